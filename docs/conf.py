@@ -1,0 +1,34 @@
+"""Sphinx configuration for torchrl-trgppo."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+sys.path.insert(0, os.path.abspath(".."))
+
+project = "torchrl-trgppo"
+author = "torchrl-trgppo developers"
+copyright = "2026, torchrl-trgppo developers"
+release = "0.1.0"
+
+extensions = [
+    "sphinx.ext.autodoc",
+    "sphinx.ext.napoleon",
+    "sphinx.ext.mathjax",
+    "sphinx.ext.viewcode",
+    "sphinx.ext.intersphinx",
+]
+napoleon_google_docstring = True
+napoleon_numpy_docstring = False
+autodoc_member_order = "bysource"
+autodoc_typehints = "description"
+autodoc_default_options = {"members": True, "show-inheritance": True}
+# TorchRL's and tensordict's own docstrings are not ours to keep warning-free
+autodoc_inherit_docstrings = False
+nitpicky = False
+intersphinx_mapping = {}
+html_theme = "furo"
+html_title = "torchrl-trgppo"
+exclude_patterns = ["_build"]
+suppress_warnings = ["autodoc.import_object"]

@@ -1,0 +1,115 @@
+"""Independent float64 references for the KL-to-clip math (scipy, test-only).
+
+Nothing here reuses the package's formulas: the discrete roots are found by brentq on the
+Bernoulli KL written directly, and the Gaussian bounds by SLSQP over the new policy's
+(mean, log-std) in every dimension, or by brentq along the closed-form family.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import optimize
+
+
+def _bern_kl_from_logs(log_p: float, log_q: float) -> float:
+    p = math.exp(log_p)
+    one_m_p = -math.expm1(log_p)
+    one_m_q = -math.expm1(log_q)
+    out = p * (log_p - log_q)
+    if one_m_p > 0:
+        out += one_m_p * (math.log(one_m_p) - math.log(one_m_q))
+    return out
+
+
+def discrete_bounds_ref(p: float, delta: float) -> tuple[float, float]:
+    """(log l, log u) by brentq: lower root in y = log(q/p), upper in t = log((1-q)/(1-p))."""
+    log_p = math.log(p)
+
+    def f_low(y):
+        return _bern_kl_from_logs(log_p, log_p + y) - delta
+
+    left = -1.0
+    while f_low(left) < 0:
+        left *= 2.0
+    y_low = optimize.brentq(
+        f_low, left, 0.0, xtol=1e-300, rtol=4 * np.finfo(float).eps, maxiter=2000
+    )
+    if p == 1.0:
+        return y_low, 0.0
+    one_m_p = -math.expm1(log_p)
+
+    def f_up(t):
+        # q = 1 - (1-p) e^t  (t < 0 means q > p)
+        log_q = math.log1p(-one_m_p * math.exp(t))
+        p_ = p
+        return p_ * (log_p - log_q) + one_m_p * (-t) - delta
+
+    left = -1.0
+    while f_up(left) < 0:
+        left *= 2.0
+    t_up = optimize.brentq(f_up, left, 0.0, xtol=1e-300, rtol=4 * np.finfo(float).eps, maxiter=2000)
+    log_q = math.log1p(-one_m_p * math.exp(t_up))
+    return y_low, log_q - log_p
+
+
+def gaussian_kl(mu: np.ndarray, log_sigma: np.ndarray) -> float:
+    """KL(N(0, I) || N(mu, diag(sigma^2)))."""
+    var = np.exp(2 * log_sigma)
+    return float(np.sum(log_sigma + (1 + mu**2) / (2 * var) - 0.5))
+
+
+def gaussian_log_ratio(z: np.ndarray, mu: np.ndarray, log_sigma: np.ndarray) -> float:
+    """log N(z; mu, sigma) - log N(z; 0, I)."""
+    return float(np.sum(-log_sigma - (z - mu) ** 2 / (2 * np.exp(2 * log_sigma)) + z**2 / 2))
+
+
+def gaussian_bounds_slsqp(z: np.ndarray, delta: float, restarts: int = 6, seed: int = 0):
+    """(log l, log u) by SLSQP over (mu, log sigma) with KL <= delta, best of restarts."""
+    rng = np.random.default_rng(seed)
+    d = z.shape[0]
+    out = []
+    for sign in (-1.0, 1.0):
+        best = None
+        for k in range(restarts):
+            x0 = np.zeros(2 * d) if k == 0 else rng.normal(0, 0.05, 2 * d)
+            res = optimize.minimize(
+                lambda x, sign=sign: -sign * gaussian_log_ratio(z, x[:d], x[d:]),
+                x0,
+                method="SLSQP",
+                constraints=[{"type": "ineq", "fun": lambda x: delta - gaussian_kl(x[:d], x[d:])}],
+                options={"ftol": 1e-15, "maxiter": 1000},
+            )
+            val = gaussian_log_ratio(z, res.x[:d], res.x[d:])
+            feasible = gaussian_kl(res.x[:d], res.x[d:]) <= delta * (1 + 1e-6)
+            if feasible and (best is None or sign * val > sign * best):
+                best = val
+        out.append(best)
+    return out[0], out[1]
+
+
+def gaussian_bounds_family(z: np.ndarray, delta: float) -> tuple[float, float]:
+    """(log l, log u) by brentq along the family mu = tau z, sigma^2 = (1-tau)(1+tau z^2)."""
+    z2 = z.astype(np.float64) ** 2
+
+    def kl(tau):
+        s = (1 - tau) * (1 + tau * z2)
+        return float(np.sum(0.5 * (np.log(s) + (1 + tau**2 * z2) / s - 1)))
+
+    def log_r(tau):
+        mu = tau * z
+        log_sigma = 0.5 * (np.log1p(-tau) + np.log1p(tau * z2))
+        return gaussian_log_ratio(z, mu, log_sigma)
+
+    t_up = optimize.brentq(
+        lambda t: kl(t) - delta, 0.0, 1.0 - 1e-16, xtol=1e-300, rtol=1e-15, maxiter=5000
+    )
+    m = float(z2.max())
+    left = -1.0 / m * (1 - 1e-16) if m > 0 else -1.0
+    while m == 0 and kl(left) < delta:
+        left *= 2.0
+    t_low = optimize.brentq(
+        lambda t: kl(t) - delta, left, 0.0, xtol=1e-300, rtol=1e-15, maxiter=5000
+    )
+    return log_r(t_low), log_r(t_up)

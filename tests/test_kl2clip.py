@@ -1,0 +1,390 @@
+"""The KL-to-clip math against independent scipy references, and its properties."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from reference import (
+    discrete_bounds_ref,
+    gaussian_bounds_family,
+    gaussian_bounds_slsqp,
+    gaussian_kl,
+)
+from scipy import optimize
+
+from torchrl_trgppo import kl2clip
+from torchrl_trgppo.kl2clip import (
+    bernoulli_kl,
+    discrete_delta_from_epsilon,
+    discrete_log_bounds,
+    gaussian_delta_from_epsilon,
+    gaussian_family_kl,
+    gaussian_log_bounds,
+    truncate_log_bounds,
+)
+
+PS = [1e-8, 1e-6, 1e-4, 1e-3, 0.01, 0.05, 0.1, 0.3, 0.5, 0.7, 0.9, 0.99, 0.999, 1 - 1e-7, 1.0]
+DELTAS = [1e-4, 1e-3, 0.003, 0.02, 0.05, 0.1, 0.3]
+
+
+def _rel(a: float, b: float) -> float:
+    if b == 0:
+        return abs(a)
+    return abs(a - b) / abs(b)
+
+
+# --------------------------------------------------------------------------- discrete
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-6), (torch.float32, 1e-3)])
+def test_discrete_matches_brentq(dtype, tol):
+    p = torch.tensor(PS, dtype=torch.float64)
+    for delta in DELTAS:
+        lp = p.log().to(dtype)
+        log_low, log_high = discrete_log_bounds(lp, delta)
+        assert log_low.dtype == dtype and log_high.dtype == dtype
+        for i, pi in enumerate(PS):
+            # the reference runs at the probability the input dtype actually holds
+            p_in = math.exp(float(lp[i]))
+            p_in = min(p_in, 1.0)
+            ref_low, ref_high = discrete_bounds_ref(p_in, delta)
+            assert _rel(float(log_low[i]), ref_low) <= tol, (pi, delta)
+            if pi < 1.0:
+                assert _rel(float(log_high[i]), ref_high) <= tol, (pi, delta)
+
+
+def test_discrete_kl_at_bounds_equals_delta():
+    p = torch.tensor(PS[:-1], dtype=torch.float64)
+    for delta in DELTAS:
+        log_low, log_high = discrete_log_bounds(p.log(), delta)
+        for bound in (log_low, log_high):
+            log_q = p.log() + bound
+            # where 1 - q is tiny the KL cannot be evaluated from log q to 7 digits
+            ok = log_q < -1e-4
+            kl = bernoulli_kl(p.log()[ok], log_q[ok])
+            torch.testing.assert_close(kl, torch.full_like(kl, delta), rtol=1e-7, atol=0)
+
+
+@pytest.mark.parametrize("k", [3, 5])
+def test_discrete_bounds_are_optimal_over_the_simplex(k):
+    """SLSQP over every categorical distribution: proportional rescaling is optimal."""
+    rng = np.random.default_rng(k)
+    old = rng.dirichlet(np.ones(k))
+    delta = 0.05
+    log_low, log_high = discrete_log_bounds(torch.tensor(old).log(), delta)
+
+    def kl(x):
+        new = np.exp(x) / np.exp(x).sum()
+        return float(np.sum(old * (np.log(old) - np.log(new))))
+
+    for a in range(k):
+        for sign, ours in ((1.0, log_high[a]), (-1.0, log_low[a])):
+            best = -np.inf
+            for start in range(3):
+                x0 = np.log(old) + rng.normal(0, 0.01 * start, k)
+                res = optimize.minimize(
+                    lambda x, a=a, sign=sign: (
+                        -sign * (x[a] - np.log(np.exp(x).sum()) - np.log(old[a]))
+                    ),
+                    x0,
+                    method="SLSQP",
+                    constraints=[{"type": "ineq", "fun": lambda x: delta - kl(x)}],
+                    options={"ftol": 1e-14, "maxiter": 500},
+                )
+                if kl(res.x) <= delta * (1 + 1e-6):
+                    best = max(best, -res.fun)
+            assert abs(sign * best - float(ours)) <= 1e-5 * max(1.0, abs(float(ours)))
+
+
+def test_discrete_limits():
+    log_low, log_high = discrete_log_bounds(torch.zeros(3, dtype=torch.float64), 0.05)
+    torch.testing.assert_close(log_high, torch.zeros(3, dtype=torch.float64))
+    torch.testing.assert_close(log_low, torch.full((3,), -0.05, dtype=torch.float64))
+    # rare action: log_low ~ -delta/p stays finite where exp underflows
+    lp = torch.tensor([math.log(1e-8), math.log(1e-30), -700.0], dtype=torch.float64)
+    log_low, log_high = discrete_log_bounds(lp, 0.02)
+    assert torch.isfinite(log_low).all() and torch.isfinite(log_high).all()
+    assert log_low[0].exp() == 0  # the ratio itself underflows
+    assert _rel(float(log_low[0]), -0.02 / 1e-8) < 0.01
+    assert (log_high <= -lp).all()  # u <= 1/p
+    # tiny positive rounding above 0 is accepted
+    log_low, log_high = discrete_log_bounds(torch.tensor([1e-7]), 0.1)
+    assert torch.isfinite(log_low).all() and log_high.item() == 0.0
+
+
+def test_discrete_shape_dtype_broadcast():
+    lp = torch.rand(4, 3, 2).clamp_min(1e-3).log()
+    delta = torch.tensor([0.01, 0.02])
+    log_low, log_high = discrete_log_bounds(lp, delta)
+    assert log_low.shape == (4, 3, 2) and log_high.shape == (4, 3, 2)
+    for half in (torch.float16, torch.bfloat16):
+        lo_h, hi_h = discrete_log_bounds(lp.to(half), 0.02)
+        assert lo_h.dtype == half and hi_h.dtype == half
+        lo_f, hi_f = discrete_log_bounds(lp.to(half).float(), 0.02)
+        torch.testing.assert_close(lo_h, lo_f.to(half))
+        torch.testing.assert_close(hi_h, hi_f.to(half))
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    p=st.floats(1e-8, 1.0),
+    q=st.floats(1e-8, 1.0),
+    delta=st.floats(1e-4, 0.3),
+)
+def test_discrete_properties(p, q, delta):
+    lp = torch.tensor([p, q], dtype=torch.float64).log()
+    log_low, log_high = discrete_log_bounds(lp, delta)
+    assert (log_low <= 0).all() and (log_high >= 0).all()
+    assert torch.isfinite(log_low).all() and torch.isfinite(log_high).all()
+    # the paper's Lemma 2: u grows and l shrinks as pi_old(a|s) falls
+    if p < q:
+        assert log_high[0] >= log_high[1] - 1e-12
+        assert log_low[0] <= log_low[1] + 1e-12
+
+
+def test_delta_to_zero_gives_zero_bounds():
+    lp = torch.tensor([0.01, 0.3, 0.9], dtype=torch.float64).log()
+    z = torch.tensor([[0.0, 0.0], [1.0, -2.0], [5.0, 0.1]], dtype=torch.float64)
+    previous = None
+    for delta in (1e-2, 1e-4, 1e-6, 1e-8):
+        width = torch.cat(
+            [
+                torch.stack(discrete_log_bounds(lp, delta)).abs(),
+                torch.stack(gaussian_log_bounds(z, delta)).abs(),
+            ],
+            -1,
+        ).max()
+        if previous is not None:
+            assert width < previous
+        previous = width
+    assert previous < 1e-2
+
+
+# --------------------------------------------------------------------------- gaussian
+
+
+def _z_cases(rng):
+    cases = []
+    for d in (1, 2, 3, 6, 11, 17, 21):
+        cases.append(np.zeros(d))
+        cases.append(np.full(d, 10.0))
+        cases.append(np.eye(d)[0] * 10.0)
+        for _ in range(3):
+            cases.append(rng.uniform(-10, 10, d) * rng.uniform(0, 1, d))
+    return cases
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-6), (torch.float32, 1e-3)])
+def test_gaussian_matches_brentq_family(dtype, tol):
+    rng = np.random.default_rng(0)
+    for z in _z_cases(rng):
+        for delta in (1e-4, 0.003, 0.03, 0.3):
+            zt = torch.tensor(z, dtype=dtype)
+            log_low, log_high = gaussian_log_bounds(zt[None], delta)
+            ref_low, ref_high = gaussian_bounds_family(zt.double().numpy(), delta)
+            assert log_low.dtype == dtype
+            assert _rel(float(log_low[0]), ref_low) <= tol, (z, delta)
+            assert _rel(float(log_high[0]), ref_high) <= tol, (z, delta)
+
+
+@pytest.mark.parametrize("d", [1, 2, 3, 6, 17])
+def test_gaussian_is_optimal_against_slsqp(d):
+    """The closed-form family is not assumed: SLSQP searches all diagonal Gaussians."""
+    rng = np.random.default_rng(d)
+    for scale, delta in ((0.5, 0.01), (1.5, 0.05), (3.0, 0.3)):
+        z = rng.normal(size=d) * scale
+        log_low, log_high = gaussian_log_bounds(torch.tensor(z)[None], delta)
+        ref_low, ref_high = gaussian_bounds_slsqp(z, delta)
+        assert _rel(float(log_high[0]), ref_high) < 1e-6
+        assert _rel(float(log_low[0]), ref_low) < 1e-6
+
+
+def test_gaussian_kl_at_bounds_equals_delta():
+    rng = np.random.default_rng(1)
+    z = torch.tensor(rng.normal(size=(64, 6)) * 2)
+    delta = 0.04
+    for tau in kl2clip._gaussian_roots(z * z, torch.full((64,), delta, dtype=z.dtype)):
+        torch.testing.assert_close(
+            gaussian_family_kl(tau, z), torch.full((64,), delta, dtype=z.dtype)
+        )
+        # and the KL of the new policy itself, computed independently
+        for i in range(3):
+            t = float(tau[i])
+            zi = z[i].numpy()
+            mu, log_sigma = t * zi, 0.5 * np.log((1 - t) * (1 + t * zi**2))
+            assert abs(gaussian_kl(mu, log_sigma) - delta) < 1e-10
+
+
+@pytest.mark.parametrize("delta", [1e-4, 0.05, 0.3])
+def test_newton_converges_within_budget(delta, monkeypatch):
+    """The solvers' fixed steps are more than enough: 2 fewer give the same answer."""
+    rng = np.random.default_rng(2)
+    z = torch.tensor(rng.normal(size=(512, 6)) * rng.uniform(0, 10, size=(512, 1)))
+    lp = torch.tensor(PS, dtype=torch.float64).log()
+    full = (*gaussian_log_bounds(z, delta), *discrete_log_bounds(lp, delta))
+    monkeypatch.setattr(kl2clip, "_GAUSSIAN_NEWTON_STEPS", kl2clip._GAUSSIAN_NEWTON_STEPS - 2)
+    monkeypatch.setattr(kl2clip, "_DISCRETE_NEWTON_STEPS", kl2clip._DISCRETE_NEWTON_STEPS - 2)
+    fewer = (*gaussian_log_bounds(z, delta), *discrete_log_bounds(lp, delta))
+    for a, b in zip(full, fewer):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=0)
+
+
+def test_gaussian_limits_and_dtypes():
+    z = torch.zeros(5, 3)
+    log_low, log_high = gaussian_log_bounds(z, 0.05)
+    assert torch.isfinite(log_low).all() and torch.isfinite(log_high).all()
+    big = torch.tensor([[1e4, 0.0], [-1e4, 1e4], [1e4, 3.0]])
+    for t in gaussian_log_bounds(big, 0.05):
+        assert torch.isfinite(t).all()
+    for half in (torch.float16, torch.bfloat16):
+        lo, hi = gaussian_log_bounds(torch.randn(7, 4).to(half), 0.05)
+        assert lo.dtype == half and hi.dtype == half and lo.shape == (7,)
+    # delta that broadcasts against the batch
+    lo, hi = gaussian_log_bounds(torch.randn(4, 1, 3).expand(4, 2, 3), torch.tensor([0.01, 0.1]))
+    assert lo.shape == (4, 2)
+    assert (hi[:, 1] > hi[:, 0]).all()
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    z=st.lists(st.floats(-10, 10), min_size=1, max_size=8),
+    delta=st.floats(1e-4, 0.3),
+    seed=st.integers(0, 2**16),
+)
+def test_gaussian_properties(z, delta, seed):
+    zt = torch.tensor(z, dtype=torch.float64)
+    g = torch.Generator().manual_seed(seed)
+    perm = torch.randperm(len(z), generator=g)
+    signs = torch.randint(0, 2, (len(z),), generator=g).double() * 2 - 1
+    batch = torch.stack([zt, zt[perm] * signs])
+    log_low, log_high = gaussian_log_bounds(batch, delta)
+    assert (log_low <= 0).all() and (log_high >= 0).all()
+    # invariant to the sign and order of the components
+    torch.testing.assert_close(log_low[0], log_low[1], rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(log_high[0], log_high[1], rtol=1e-9, atol=1e-12)
+    # the isotropic reduction is never wider than the exact range
+    iso_low, iso_high = gaussian_log_bounds(batch, delta, "isotropic")
+    assert (iso_high <= log_high + 1e-9).all()
+    assert (iso_low >= log_low - 1e-9).all()
+    # equal |z_i|: the reduction is exact
+    eq = zt.abs().mean().expand(len(z)) * signs
+    lo_e, hi_e = gaussian_log_bounds(eq[None], delta)
+    lo_i, hi_i = gaussian_log_bounds(eq[None], delta, "isotropic")
+    torch.testing.assert_close(lo_e, lo_i, rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(hi_e, hi_i, rtol=1e-9, atol=1e-12)
+
+
+def test_gaussian_lemma_in_one_dimension():
+    # farther from the mode = less likely under pi_old = wider range
+    z = torch.linspace(0, 6, 61, dtype=torch.float64)[:, None]
+    log_low, log_high = gaussian_log_bounds(z, 0.03)
+    assert (log_high.diff() > 0).all()
+    assert (log_low.diff() < 0).all()
+
+
+def test_isotropic_equals_exact_in_one_dimension():
+    z = torch.linspace(-8, 8, 33, dtype=torch.float64)[:, None]
+    for a, b in zip(gaussian_log_bounds(z, 0.05), gaussian_log_bounds(z, 0.05, "isotropic")):
+        torch.testing.assert_close(a, b)
+
+
+def test_math_note_example_exact_beats_reduction():
+    # kl2clip-math.md: d = 3 the reduction is much narrower than the exact range for an
+    # action far out along one axis
+    z = torch.tensor([[4.0, 0.0, 0.0]], dtype=torch.float64)
+    _, exact = gaussian_log_bounds(z, 0.05)
+    _, iso = gaussian_log_bounds(z, 0.05, "isotropic")
+    assert exact.exp() > 1.5 * iso.exp()
+
+
+# --------------------------------------------------------------------------- delta, truncation
+
+
+def test_gaussian_delta_rules_match_the_mode():
+    for d in (1, 3, 6, 17):
+        for eps in (0.1, 0.2, 0.3):
+            zero = torch.zeros(1, d, dtype=torch.float64)
+            _, log_high = gaussian_log_bounds(zero, gaussian_delta_from_epsilon(eps, d, "upper"))
+            log_low, _ = gaussian_log_bounds(zero, gaussian_delta_from_epsilon(eps, d, "lower"))
+            assert abs(log_high.exp().item() - (1 + eps)) < 1e-9
+            assert abs(log_low.exp().item() - (1 - eps)) < 1e-9
+    # the figures of the math note
+    assert round(gaussian_delta_from_epsilon(0.2, 1, rule="reference"), 3) == 0.058
+    assert round(gaussian_delta_from_epsilon(0.2, 1), 4) == 0.0431
+    assert round(gaussian_delta_from_epsilon(0.2, 6, rule="reference"), 4) == 0.0085
+    assert round(gaussian_delta_from_epsilon(0.2, 6), 4) == 0.0081
+
+
+def test_discrete_delta_rule_never_narrower_than_ppo():
+    torch.manual_seed(0)
+    lp = torch.rand(2048).clamp(1e-6, 1).log().double()
+    adv = torch.randn(2048).double()
+    eps = 0.2
+    delta = discrete_delta_from_epsilon(lp, adv, eps)
+    log_low, log_high = discrete_log_bounds(lp, delta)
+    usable = lp + math.log1p(eps) < 0
+    assert (log_high[usable & (adv > 0)] >= math.log1p(eps) - 1e-9).all()
+    assert (log_low[adv < 0] <= math.log1p(-eps) + 1e-9).all()
+    # the maximiser hits PPO's range exactly
+    assert torch.isclose(
+        log_high[usable & (adv > 0)].min(), torch.tensor(math.log1p(eps)).double()
+    ) or torch.isclose(log_low[adv < 0].max(), torch.tensor(math.log1p(-eps)).double())
+    # degenerate batch: no usable sample gives a tiny delta and PPO's range
+    tiny = discrete_delta_from_epsilon(torch.zeros(4), torch.zeros(4), eps)
+    assert 0 < tiny.item() < 1e-30
+
+
+def test_truncation():
+    log_low, log_high = truncate_log_bounds(
+        torch.tensor([-0.01, -1.0]), torch.tensor([0.01, 1.0]), 0.2
+    )
+    torch.testing.assert_close(log_low, torch.tensor([math.log(0.8), -1.0]))
+    torch.testing.assert_close(log_high, torch.tensor([math.log(1.2), 1.0]))
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize("delta", [0.0, -0.1, math.nan, math.inf, "a", torch.tensor([0.1, -1.0])])
+def test_bad_delta(delta):
+    with pytest.raises(ValueError, match="delta"):
+        discrete_log_bounds(torch.tensor([-0.5, -0.1]), delta)
+    with pytest.raises(ValueError, match="delta"):
+        gaussian_log_bounds(torch.zeros(2, 3), delta)
+
+
+def test_bad_inputs_name_the_argument():
+    with pytest.raises(ValueError, match="log_prob"):
+        discrete_log_bounds(torch.tensor([0.1]), 0.1)
+    for bad in (math.nan, math.inf, -math.inf):
+        with pytest.raises(ValueError, match="log_prob"):
+            discrete_log_bounds(torch.tensor([bad]), 0.1)
+        with pytest.raises(ValueError, match="z"):
+            gaussian_log_bounds(torch.tensor([[bad, 0.0]]), 0.1)
+    with pytest.raises(ValueError, match="z"):
+        gaussian_log_bounds(torch.tensor(1.0), 0.1)
+    with pytest.raises(ValueError, match="z"):
+        gaussian_log_bounds(torch.zeros(3, 0), 0.1)
+    with pytest.raises(ValueError, match="method"):
+        gaussian_log_bounds(torch.zeros(3, 2), 0.1, "iso")
+    with pytest.raises(ValueError, match="log_prob"):
+        discrete_log_bounds(torch.tensor([1]), 0.1)
+    with pytest.raises(ValueError, match="clip_epsilon"):
+        gaussian_delta_from_epsilon(1.5, 3)
+    with pytest.raises(ValueError, match="action_dim"):
+        gaussian_delta_from_epsilon(0.2, 0)
+    with pytest.raises(ValueError, match="side"):
+        gaussian_delta_from_epsilon(0.2, 2, side="both")
+
+
+def test_no_host_sync_without_validation():
+    """With validate=False the solvers are traceable end to end (no data-dependent branch)."""
+    lp = torch.rand(16).clamp_min(1e-4).log()
+    z = torch.randn(16, 6)
+    torch.jit.trace(lambda x: discrete_log_bounds(x, 0.02, validate=False), (lp,))
+    torch.jit.trace(lambda x: gaussian_log_bounds(x, 0.02, validate=False), (z,))

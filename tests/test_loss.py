@@ -1,0 +1,336 @@
+"""TRGClipPPOLoss and KLToClip: equivalence with ClipPPOLoss, clipping semantics, errors."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.modules import (
+    IndependentNormal,
+    MaskedCategorical,
+    OneHotCategorical,
+    ProbabilisticActor,
+    TanhNormal,
+    ValueOperator,
+)
+from torchrl.objectives import ClipPPOLoss
+
+from torchrl_trgppo import KLToClip, TRGClipPPOLoss
+from torchrl_trgppo.kl2clip import gaussian_log_bounds
+
+OBS, ACT, N_ACTIONS, B = 5, 3, 4, 64
+
+
+def gaussian_actor(dist_class=TanhNormal, dist_kwargs=None, seed=0):
+    torch.manual_seed(seed)
+    net = TensorDictModule(
+        nn.Sequential(nn.Linear(OBS, 32), nn.Tanh(), nn.Linear(32, 2 * ACT), NormalParamExtractor()),
+        ["observation"],
+        ["loc", "scale"],
+    )
+    return ProbabilisticActor(
+        net,
+        ["loc", "scale"],
+        distribution_class=dist_class,
+        distribution_kwargs=dist_kwargs or {},
+        return_log_prob=True,
+    )
+
+
+def categorical_actor(dist_class=OneHotCategorical, seed=0):
+    torch.manual_seed(seed)
+    net = TensorDictModule(
+        nn.Sequential(nn.Linear(OBS, 32), nn.Tanh(), nn.Linear(32, N_ACTIONS)),
+        ["observation"],
+        ["logits"],
+    )
+    in_keys = ["logits"]
+    if dist_class is MaskedCategorical:
+        in_keys = {"logits": "logits", "mask": "action_mask"}
+    return ProbabilisticActor(net, in_keys, distribution_class=dist_class, return_log_prob=True)
+
+
+def critic(seed=1):
+    torch.manual_seed(seed)
+    return ValueOperator(nn.Sequential(nn.Linear(OBS, 32), nn.Tanh(), nn.Linear(32, 1)), ["observation"])
+
+
+def batch(actor, seed=2):
+    torch.manual_seed(seed)
+    td = TensorDict({"observation": torch.randn(B, OBS)}, [B])
+    mask = torch.ones(B, N_ACTIONS, dtype=torch.bool)
+    mask[::3, 0] = False  # some actions unavailable (read by MaskedCategorical only)
+    td["action_mask"] = mask
+    with torch.no_grad():
+        actor(td)
+    td["advantage"] = torch.randn(B, 1)
+    td["state_value"] = torch.randn(B, 1)
+    td["value_target"] = torch.randn(B, 1)
+    return td
+
+
+def perturb(module, scale=0.3, seed=3):
+    """Move the policy away from the one that collected the batch, so ratios != 1."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.add_(torch.randn(p.shape, generator=g) * scale)
+
+
+def grads(loss_module, td, keys=("loss_objective", "loss_critic", "loss_entropy")):
+    loss_module.zero_grad()
+    torch.manual_seed(0)  # TanhNormal's entropy is a Monte-Carlo estimate
+    out = loss_module(td)
+    sum(out[k] for k in keys if k in out.keys()).backward()
+    return out, {n: p.grad.clone() for n, p in loss_module.named_parameters() if p.grad is not None}
+
+
+@pytest.mark.parametrize("kind", ["tanh_normal", "categorical"])
+def test_vanishing_trust_region_equals_clip_ppo(kind):
+    actor = gaussian_actor() if kind == "tanh_normal" else categorical_actor()
+    td = batch(actor)
+    perturb(actor)
+    value = critic()
+    ppo = ClipPPOLoss(actor, value, clip_epsilon=0.2)
+    trg = TRGClipPPOLoss(actor, value, clip_epsilon=0.2, delta=1e-12)
+    out_p, g_p = grads(ppo, td)
+    out_t, g_t = grads(trg, td)
+    assert 0 < out_p["clip_fraction"] < 1  # the test clips something
+    for key in ("loss_objective", "loss_critic", "loss_entropy", "clip_fraction"):
+        torch.testing.assert_close(out_t[key], out_p[key], rtol=1e-6, atol=1e-6)
+    assert g_p.keys() == g_t.keys() and len(g_p) > 0
+    for name in g_p:
+        torch.testing.assert_close(g_t[name], g_p[name], rtol=1e-6, atol=1e-6)
+    assert out_t["clip_wider_fraction"] == 0
+
+
+@pytest.mark.parametrize("kind", ["tanh_normal", "categorical"])
+def test_never_clips_more_than_ppo(kind):
+    actor = gaussian_actor() if kind == "tanh_normal" else categorical_actor()
+    td = batch(actor)
+    perturb(actor, scale=0.05)
+    ppo = ClipPPOLoss(actor, critic(), clip_epsilon=0.2)
+    trg = TRGClipPPOLoss(actor, critic(), clip_epsilon=0.2, delta="auto")
+    clip_ppo = ppo(td)["clip_fraction"]
+    assert 0.1 < clip_ppo < 0.9
+    out = trg(td)
+    assert out["clip_fraction"] <= clip_ppo
+    assert out["clip_fraction"] < clip_ppo  # and strictly fewer on this batch
+    assert out["clip_upper_mean"] >= 1.2 - 1e-6 and out["clip_lower_mean"] <= 0.8 + 1e-6
+    assert out["clip_upper_max"] >= out["clip_upper_mean"]
+    assert out["clip_lower_min"] <= out["clip_lower_mean"]
+    assert 0 < out["clip_wider_fraction"] <= 1
+    assert out["kl_max"] >= out["kl_mean"] > 0
+
+
+def test_outside_own_range_gets_zero_gradient():
+    """Per-sample gradient: zero exactly where the ratio left its range on the favoured side."""
+    actor = gaussian_actor()
+    td = batch(actor)
+    perturb(actor, scale=0.1)
+    trg = TRGClipPPOLoss(actor, critic(), delta=0.05, reduction="none", entropy_bonus=False)
+    KLToClip(actor, delta=0.05)(td)
+    with torch.no_grad():
+        log_ratio = actor.get_dist(td.clone()).log_prob(td["action"]) - td["action_log_prob"]
+    adv = td["advantage"].squeeze(-1)
+    low, high = td["clip_log_low"], td["clip_log_high"]
+    clipped = ((log_ratio > high) & (adv > 0)) | ((log_ratio < low) & (adv < 0))
+    free = (log_ratio < high) & (log_ratio > low)
+    assert clipped.any() and free.any()
+    params = [p for p in trg.actor_network_params.values(True, True)]
+    for i in range(B):
+        out = trg(td[i : i + 1])
+        g = torch.autograd.grad(out["loss_objective"].sum(), params, allow_unused=True)
+        norm = sum(x.abs().sum() for x in g if x is not None)
+        if clipped[i]:
+            assert norm == 0
+        elif free[i]:
+            assert norm > 0
+
+
+def test_tanh_normal_bounds_equal_the_presquash_gaussian():
+    low, high = torch.tensor([-2.0, 0.0, -1.0]), torch.tensor([1.0, 3.0, 1.0])
+    actor = gaussian_actor(TanhNormal, {"low": low, "high": high})
+    td = batch(actor)
+    KLToClip(actor, delta=0.03)(td)
+    dist = actor.build_dist_from_params(td)
+    base = dist.base_dist.base_dist
+    y = (td["action"].double() - (high + low) / 2) / ((high - low) / 2)
+    x = torch.atanh(y.clamp(-1 + 1e-7, 1 - 1e-7))
+    z = (x - base.loc.double()) / base.scale.double()
+    from torchrl_trgppo.kl2clip import truncate_log_bounds
+
+    ref = truncate_log_bounds(*gaussian_log_bounds(z, 0.03), 0.2)
+    torch.testing.assert_close(td["clip_log_low"], ref[0].float(), rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(td["clip_log_high"], ref[1].float(), rtol=1e-4, atol=1e-5)
+    # and equal to the bounds an untransformed IndependentNormal actor gets for x
+    normal_actor = gaussian_actor(IndependentNormal)
+    td_n = td.select("observation", "loc", "scale").clone()
+    td_n["action"] = x.float()
+    td_n["action_log_prob"] = normal_actor.build_dist_from_params(td_n).log_prob(td_n["action"])
+    KLToClip(normal_actor, delta=0.03)(td_n)
+    torch.testing.assert_close(td_n["clip_log_high"], td["clip_log_high"], rtol=1e-4, atol=1e-5)
+
+
+def test_tanh_normal_at_the_action_limit_is_finite():
+    actor = gaussian_actor()
+    td = batch(actor)
+    td["action"][:4] = 1.0
+    td["action"][4:8] = -1.0
+    KLToClip(actor, delta=0.03)(td)
+    assert torch.isfinite(td["clip_log_low"]).all() and torch.isfinite(td["clip_log_high"]).all()
+
+
+@pytest.mark.parametrize("kind", ["tanh_normal", "categorical", "masked"])
+@pytest.mark.parametrize("delta", [0.02, "auto"])
+def test_klto_clip_equals_in_loss_bounds(kind, delta):
+    if kind == "tanh_normal":
+        actor = gaussian_actor()
+    elif kind == "categorical":
+        actor = categorical_actor()
+    else:
+        actor = categorical_actor(MaskedCategorical)
+    td = batch(actor)
+    trg = TRGClipPPOLoss(actor, critic(), delta=delta)
+    computed = trg(td.clone())
+    KLToClip(actor, delta=delta)(td)
+    from_keys = trg(td)
+    for key in ("loss_objective", "clip_upper_mean", "clip_lower_min", "clip_fraction"):
+        torch.testing.assert_close(from_keys[key], computed[key])
+    log_low, log_high = trg._bounds(td.exclude("clip_log_low", "clip_log_high"), trg_old(trg, td))
+    torch.testing.assert_close(log_low, td["clip_log_low"])
+    torch.testing.assert_close(log_high, td["clip_log_high"])
+
+
+def trg_old(loss, td):
+    from torchrl_trgppo.modules import old_distribution
+
+    return old_distribution(loss.actor_network, td)
+
+
+def test_categorical_bounds_only_need_log_prob():
+    actor = categorical_actor()
+    td = batch(actor)
+    KLToClip(actor, delta=0.02)(td)
+    from torchrl_trgppo.kl2clip import discrete_log_bounds, truncate_log_bounds
+
+    ref = truncate_log_bounds(*discrete_log_bounds(td["action_log_prob"], 0.02), 0.2)
+    torch.testing.assert_close(td["clip_log_high"], ref[1])
+
+
+def test_clip_ppo_features_keep_working():
+    actor = gaussian_actor()
+    td = batch(actor)
+    perturb(actor, 0.2)
+    for kwargs in (
+        {"clip_value": True},
+        {"reduction": "sum"},
+        {"reduction": "none"},
+        {"normalize_advantage": True},
+        {"functional": False},
+        {"entropy_bonus": False},
+        {"critic_coeff": 0.5, "loss_critic_type": "l2"},
+    ):
+        ppo = ClipPPOLoss(actor, critic(), **kwargs)
+        trg = TRGClipPPOLoss(actor, critic(), delta=1e-12, **kwargs)
+        torch.manual_seed(0)
+        out_p = ppo(td.clone())
+        torch.manual_seed(0)
+        out_t = trg(td.clone())
+        for key in out_p.keys():
+            torch.testing.assert_close(out_t[key], out_p[key], msg=lambda m, k=key: f"{kwargs} {k}: {m}")
+    # advantage computed by the loss's own value estimator when missing
+    td_raw = td.exclude("advantage", "value_target", "state_value")
+    td_raw["next"] = TensorDict(
+        {
+            "observation": torch.randn(B, OBS),
+            "reward": torch.randn(B, 1),
+            "done": torch.zeros(B, 1, dtype=torch.bool),
+            "terminated": torch.zeros(B, 1, dtype=torch.bool),
+        },
+        [B],
+    )
+    for loss_cls, kw in ((ClipPPOLoss, {}), (TRGClipPPOLoss, {"delta": 1e-12})):
+        loss = loss_cls(actor, critic(), **kw)
+        loss.make_value_estimator(gamma=0.9, lmbda=0.95)
+        out = loss(td_raw.clone())
+        assert torch.isfinite(out["loss_objective"])
+    # set_keys for renamed entries, bounds included
+    trg = TRGClipPPOLoss(actor, critic(), delta=0.05)
+    trg.set_keys(advantage="adv", log_low="lo", log_high="hi")
+    td2 = td.rename_key_("advantage", "adv")
+    KLToClip(actor, delta=0.05).set_keys(log_low="lo", log_high="hi")(td2)
+    assert torch.isfinite(trg(td2)["loss_objective"])
+    assert "clip_upper_mean" in trg.out_keys and "kl_max" in trg.out_keys
+
+
+def test_kl_statistics_are_exact():
+    actor = categorical_actor()
+    td = batch(actor)
+    perturb(actor, 0.2)
+    out = TRGClipPPOLoss(actor, critic(), delta=0.02)(td)
+    old = torch.distributions.Categorical(logits=td["logits"])
+    with torch.no_grad():
+        new = torch.distributions.Categorical(logits=actor(td.clone())["logits"])
+    kl = torch.distributions.kl_divergence(old, new)
+    torch.testing.assert_close(out["kl_max"], kl.max())
+    torch.testing.assert_close(out["kl_mean"], kl.mean())
+
+
+def test_errors_name_what_is_missing():
+    actor = gaussian_actor()
+    td = batch(actor)
+    trg = TRGClipPPOLoss(actor, critic(), delta=0.05)
+    with pytest.raises(KeyError, match="scale"):
+        trg(td.exclude("scale"))
+    with pytest.raises(KeyError, match="clip_log_high"):
+        trg(td.clone().set("clip_log_low", torch.zeros(B)))
+    bad2 = td.clone().update({"clip_log_low": torch.zeros(B, 2), "clip_log_high": torch.zeros(B, 2)})
+    with pytest.raises(ValueError, match="shape"):
+        trg(bad2)
+    with pytest.raises(KeyError, match="action"):
+        KLToClip(actor, delta=0.05)(td.exclude("action"))
+    with pytest.raises(ValueError, match="delta"):
+        TRGClipPPOLoss(actor, critic(), delta=-1.0)
+    with pytest.raises(ValueError, match="delta"):
+        KLToClip(actor, delta="adaptive")
+    with pytest.raises(ValueError, match="method"):
+        TRGClipPPOLoss(actor, critic(), delta=0.1, method="fast")
+    with pytest.raises(ValueError, match="clip_epsilon"):
+        TRGClipPPOLoss(actor, critic(), clip_epsilon=1.5)
+    with pytest.raises(TypeError, match="actor_network"):
+        KLToClip(nn.Linear(2, 2))
+    nan_td = td.clone()
+    nan_td["loc"][0, 0] = math.nan
+    with pytest.raises(ValueError, match="z"):
+        KLToClip(actor, delta=0.05)(nan_td)
+    with pytest.raises(KeyError, match="advantage"):
+        cat = categorical_actor()
+        KLToClip(cat, delta="auto")(batch(cat).exclude("advantage"))
+
+
+def test_unsupported_distribution_is_named():
+    torch.manual_seed(0)
+    net = TensorDictModule(nn.Linear(OBS, 2 * ACT), ["observation"], ["param"])
+
+    class Split(nn.Module):
+        def forward(self, x):
+            a, b = x.chunk(2, -1)
+            return a.exp() + 0.5, b.exp() + 0.5
+
+    net = TensorDictModule(nn.Sequential(nn.Linear(OBS, 2 * ACT), Split()), ["observation"], ["concentration1", "concentration0"])
+    actor = ProbabilisticActor(
+        net,
+        ["concentration1", "concentration0"],
+        distribution_class=torch.distributions.Beta,
+        return_log_prob=True,
+    )
+    td = TensorDict({"observation": torch.randn(B, OBS)}, [B])
+    with torch.no_grad():
+        actor(td)
+    with pytest.raises(NotImplementedError, match="Beta"):
+        KLToClip(actor, delta=0.05)(td)

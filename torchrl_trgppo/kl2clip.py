@@ -1,0 +1,530 @@
+"""KL-to-clip: TRGPPO's trust-region-guided clipping ranges, batch-wise, in pure torch.
+
+For every sampled state-action pair TRGPPO (Wang et al., NeurIPS 2019, Eq. 3) clips the
+probability ratio to
+
+.. math::
+
+    l^\\delta_{s,a} = \\min_\\pi \\Big\\{ \\frac{\\pi(a|s)}{\\pi_{old}(a|s)} :
+        D^s_{KL}(\\pi_{old}, \\pi) \\le \\delta \\Big\\}, \\qquad
+    u^\\delta_{s,a} = \\max_\\pi \\{ \\ldots \\}
+
+followed by PPO's truncation ``l <- min(l, 1-eps)``, ``u <- max(u, 1+eps)``.
+
+Everything here works on log-ratios (``log l``, ``log u``), is batched over any leading
+shape, runs a fixed number of safeguarded Newton steps (no data-dependent loop, no host
+synchronisation) and knows nothing of TorchRL. The derivations are in
+``docs/math.rst``.
+
+Public functions:
+
+* :func:`discrete_log_bounds` -- any categorical policy (Eq. 4 of the paper).
+* :func:`gaussian_log_bounds` -- diagonal Gaussian (and tanh-squashed Gaussian) policies,
+  exact solution (default) or the paper's isotropic reduction.
+* :func:`discrete_delta_from_epsilon`, :func:`gaussian_delta_from_epsilon` -- the
+  epsilon-matched choices of ``delta``.
+* :func:`truncate_log_bounds` -- PPO's truncation.
+* :func:`bernoulli_kl`, :func:`gaussian_family_kl` -- the divergences the bounds solve for,
+  exposed for checks and plots.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+__all__ = [
+    "bernoulli_kl",
+    "discrete_delta_from_epsilon",
+    "discrete_log_bounds",
+    "gaussian_delta_from_epsilon",
+    "gaussian_family_kl",
+    "gaussian_log_bounds",
+    "truncate_log_bounds",
+]
+
+# Newton steps. Both solvers start from a second-order estimate and reach float64
+# round-off in 4 (discrete) and 5 (Gaussian) steps over the tested range; the rest is
+# margin (tests/test_kl2clip.py checks that two fewer steps change nothing).
+_DISCRETE_NEWTON_STEPS = 6
+_GAUSSIAN_NEWTON_STEPS = 7
+# Whitened distances beyond this are treated as this: no policy samples there and
+# z**4 must stay finite in float32.
+_MAX_ABS_Z = 1e6
+# log_prob may exceed 0 by rounding (e.g. log_softmax of a near-deterministic policy).
+_LOG_PROB_TOL = 1e-5
+
+
+def _compute_dtype(dtype: torch.dtype, device: torch.device) -> torch.dtype:
+    # The KL residual cancels to ~delta out of terms ~sqrt(delta): float32 would lose
+    # three digits at delta = 1e-4, half precision all of them. Work in float64 (a batch
+    # is a few thousand scalars) except where the backend has none; return in kind.
+    if device.type == "mps":
+        return torch.float32
+    return torch.float64
+
+
+def _check_delta(delta, like: torch.Tensor, validate: bool) -> torch.Tensor:
+    if isinstance(delta, torch.Tensor):
+        if delta.is_floating_point() or delta.dtype in (torch.int32, torch.int64):
+            delta_t = delta.to(device=like.device, dtype=like.dtype)
+        else:
+            raise ValueError(f"delta must be a real tensor, got dtype {delta.dtype}.")
+        if validate and not bool(torch.isfinite(delta_t).all() & (delta_t > 0).all()):
+            raise ValueError(
+                "delta must be positive and finite everywhere; got a tensor with "
+                "non-positive or non-finite entries."
+            )
+        return delta_t
+    try:
+        delta_f = float(delta)
+    except (TypeError, ValueError):
+        raise ValueError(f"delta must be a positive float or tensor, got {delta!r}.") from None
+    if not (math.isfinite(delta_f) and delta_f > 0):
+        raise ValueError(f"delta must be positive and finite, got {delta!r}.")
+    return torch.tensor(delta_f, device=like.device, dtype=like.dtype)
+
+
+def _check_finite(name: str, x: torch.Tensor, validate: bool) -> None:
+    if not isinstance(x, torch.Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}.")
+    if not x.is_floating_point():
+        raise ValueError(f"{name} must be a floating-point tensor, got dtype {x.dtype}.")
+    if validate and x.numel() and not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name} holds NaN or infinite entries.")
+
+
+# --------------------------------------------------------------------------------------
+# Discrete actions
+# --------------------------------------------------------------------------------------
+
+
+def bernoulli_kl(log_p: torch.Tensor, log_q: torch.Tensor) -> torch.Tensor:
+    """KL(Bern(p) || Bern(q)) from log-probabilities, the paper's :math:`g` of Eq. 4.
+
+    With ``X = q/p`` this is :math:`g(\\pi_{old}(a|s), X) = (1-p)\\log\\frac{1-p}{1-pX}
+    - p\\log X`, the KL between the old policy and the optimal new policy that moves the
+    taken action's probability from ``p`` to ``q`` and rescales the others.
+
+    Args:
+        log_p: ``log p``, any shape, ``<= 0``.
+        log_q: ``log q``, broadcastable against ``log_p``, ``<= 0``.
+
+    Returns:
+        The divergence, broadcast shape.
+
+    Example:
+        >>> import torch
+        >>> kl = bernoulli_kl(torch.tensor(0.5).log(), torch.tensor(0.6).log())
+        >>> round(kl.item(), 6)
+        0.020411
+    """
+    p = log_p.exp()
+    log1m_p = torch.log(-torch.expm1(log_p))
+    log1m_q = torch.log(-torch.expm1(log_q))
+    # 0 * log(0/..) terms are 0 by continuity
+    first = torch.where(p > 0, p * (log_p - log_q), torch.zeros_like(p))
+    second = torch.where(p < 1, -torch.expm1(log_p) * (log1m_p - log1m_q), torch.zeros_like(p))
+    return first + second
+
+
+def _bernoulli_lower_root(
+    log_p: torch.Tensor, log1m_p: torch.Tensor, delta: torch.Tensor
+) -> torch.Tensor:
+    """``y = log(q/p) < 0`` solving ``KL_bern(p || p e^y) = delta`` (the root with q < p).
+
+    ``F(y) = -p y + (1-p) [log(1-p) - log(1-p e^y)]`` is convex and decreasing on y < 0
+    with F(0) = F'(0) = 0 and F''' > 0, so the quadratic estimate lies right of the root.
+    Newton from it lands left of the root after one step (convexity) and then increases
+    monotonically to it, so no bracket is needed.
+    """
+    p = log_p.exp()
+    one_m_p = log1m_p.exp()
+    tiny = torch.finfo(p.dtype).tiny
+    # second-order start, F ~ p / (2 (1-p)) y^2
+    y = -torch.sqrt(2 * delta * one_m_p / p.clamp_min(tiny))
+    # first-order start, exact as y -> -inf: F ~ -p y + (1-p) log(1-p); left of the root
+    y_lin = (
+        one_m_p * torch.where(one_m_p > 0, log1m_p, torch.zeros_like(p)) - delta
+    ) / p.clamp_min(tiny)
+    # at p = 1 the quadratic start degenerates to the double root y = 0
+    y = torch.where(y < 0, y, y_lin)
+    for _ in range(_DISCRETE_NEWTON_STEPS):
+        log1m_pe = torch.log(-torch.expm1(log_p + y))  # log(1 - p e^y)
+        f = -p * y + torch.where(one_m_p > 0, one_m_p * (log1m_p - log1m_pe), torch.zeros_like(p))
+        fprime = p * torch.expm1(y) / (-torch.expm1(log_p + y))
+        step = (f - delta) / fprime
+        y_new = y - step
+        # rounding at convergence can produce a 0/0 or a step to y >= 0: keep y
+        y = torch.where(torch.isfinite(y_new) & (y_new < 0), y_new, y)
+    return y
+
+
+def discrete_log_bounds(
+    log_prob: torch.Tensor,
+    delta: float | torch.Tensor,
+    *,
+    validate: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Log clipping range of TRGPPO for a discrete action, before truncation (Eq. 3-4).
+
+    Solves the paper's Eq. 4, :math:`g(\\pi_{old}(a|s), X) = \\delta`, whose two roots
+    ``X in (0, 1)`` and ``X in (1, 1/p)`` are the lower and upper clipping ratios
+    :math:`l^\\delta_{s,a}` and :math:`u^\\delta_{s,a}` of Eq. 3 for a categorical policy
+    with any number of actions. Only ``p = pi_old(a|s)`` of the taken action matters, so
+    the bounds need nothing but the stored sample log-probability.
+
+    Limits: ``p = 1`` gives ``(-delta, 0)``; as ``p -> 0``, ``log_low ~ -delta/p``
+    (finite where ``exp`` of it underflows; clamped to the dtype's range only for p below
+    about 1e-300) and ``log_high -> log(delta/p)``, never above ``-log p``.
+
+    Args:
+        log_prob: :math:`\\log\\pi_{old}(a|s)` of the taken action, any shape, ``<= 0``.
+        delta: the trust-region radius :math:`\\delta > 0`, a float or a tensor that
+            broadcasts against ``log_prob``.
+        validate: check the inputs (one host synchronisation). Turn off inside
+            compiled or GPU-bound code once the pipeline is known to be sane.
+
+    Returns:
+        ``(log_low, log_high)``: :math:`\\log l^\\delta` and :math:`\\log u^\\delta`, the
+        broadcast shape of ``log_prob`` and ``delta``, in ``log_prob``'s dtype and device.
+
+    Raises:
+        ValueError: ``delta`` not positive and finite; ``log_prob`` above 0 (beyond
+            rounding), NaN or infinite.
+
+    Example:
+        >>> import torch
+        >>> log_low, log_high = discrete_log_bounds(torch.tensor([0.9, 0.1]).log(), 0.02)
+        >>> log_high.exp()  # the rare action may grow much more than PPO's 1.2
+        tensor([1.0549, 1.7038])
+    """
+    _check_finite("log_prob", log_prob, validate)
+    if validate and log_prob.numel() and bool((log_prob > _LOG_PROB_TOL).any()):
+        raise ValueError(
+            f"log_prob must be a log-probability (<= 0); got a maximum of "
+            f"{log_prob.max().item():.3g}."
+        )
+    out_dtype = log_prob.dtype
+    dtype = _compute_dtype(out_dtype, log_prob.device)
+    lp = log_prob.to(dtype)
+    delta_t = _check_delta(delta, lp, validate)
+    lp, delta_t = torch.broadcast_tensors(lp, delta_t)
+    # p below `tiny` cannot be represented; its lower bound is far beyond any ratio anyway
+    log_tiny = math.log(torch.finfo(dtype).tiny)
+    lp = lp.clamp(min=log_tiny, max=0.0)
+    log1m_p = torch.log(-torch.expm1(lp))  # -inf at p = 1
+
+    # lower root: q = p e^y. Upper root by the symmetry KL(p||q) = KL(1-p||1-q):
+    # 1-q = (1-p) e^y' is the lower root for 1-p. Both sides run as one stacked batch.
+    at_one = torch.isneginf(log1m_p)
+    safe_log1m_p = torch.where(at_one, torch.zeros_like(lp), log1m_p)
+    y_low, y_up = _bernoulli_lower_root(
+        torch.stack([lp, safe_log1m_p]), torch.stack([log1m_p, lp]), delta_t
+    )
+    log_high = torch.log(-torch.expm1(log1m_p + y_up)) - lp
+    log_high = torch.where(at_one, torch.zeros_like(lp), log_high.clamp_min(0.0))
+
+    finfo = torch.finfo(out_dtype)
+    log_low = y_low.clamp(min=finfo.min, max=0.0)
+    return log_low.to(out_dtype), log_high.clamp(max=finfo.max).to(out_dtype)
+
+
+def discrete_delta_from_epsilon(
+    log_prob: torch.Tensor,
+    advantage: torch.Tensor,
+    clip_epsilon: float,
+) -> torch.Tensor:
+    """The paper's per-batch choice of delta for discrete actions (Section 5.2).
+
+    .. math::
+
+        \\delta = \\max\\big( g(p^+, 1+\\epsilon),\\; g(p^-, 1-\\epsilon) \\big),\\quad
+        p^+ = \\max_{t: \\hat A_t > 0} \\pi_{old}(a_t|s_t),\\;
+        p^- = \\max_{t: \\hat A_t < 0} \\pi_{old}(a_t|s_t)
+
+    with :math:`g` of Eq. 4. With it TRGPPO's ranges are never narrower than PPO's and its
+    maximal KL equals PPO's (Theorem 4). Samples with ``p (1+eps) >= 1`` cannot reach
+    PPO's upper ratio at all and take no part in ``p+``. A batch with no usable sample
+    on either side gives the smallest positive delta, so truncation yields PPO's range.
+
+    Args:
+        log_prob: :math:`\\log\\pi_{old}(a_t|s_t)` of the batch, any shape.
+        advantage: :math:`\\hat A_t`, same number of elements as ``log_prob``.
+        clip_epsilon: PPO's :math:`\\epsilon` in (0, 1).
+
+    Returns:
+        A 0-d tensor in ``log_prob``'s dtype.
+
+    Example:
+        >>> import torch
+        >>> lp = torch.tensor([0.5, 0.2, 0.7]).log()
+        >>> adv = torch.tensor([1.0, 1.0, -1.0])
+        >>> round(discrete_delta_from_epsilon(lp, adv, 0.2).item(), 4)
+        0.0413
+    """
+    _check_epsilon(clip_epsilon)
+    if log_prob.numel() != advantage.numel():
+        raise ValueError(
+            f"advantage must have one entry per log_prob; got {advantage.numel()} and "
+            f"{log_prob.numel()}."
+        )
+    dtype = _compute_dtype(log_prob.dtype, log_prob.device)
+    lp = log_prob.reshape(-1).to(dtype).clamp(max=0.0)
+    adv = advantage.reshape(-1).to(device=lp.device)
+    log_up = math.log1p(clip_epsilon)
+    log_down = math.log1p(-clip_epsilon)
+    ninf = torch.full_like(lp, -math.inf)
+    usable_up = (adv > 0) & (lp + log_up < 0)
+    lp_plus = torch.where(usable_up, lp, ninf).max()
+    lp_minus = torch.where(adv < 0, lp, ninf).max()
+    kl_up = torch.where(
+        torch.isfinite(lp_plus),
+        bernoulli_kl(lp_plus.clamp_min(-1e30), lp_plus.clamp_min(-1e30) + log_up),
+        torch.zeros_like(lp_plus),
+    )
+    kl_down = torch.where(
+        torch.isfinite(lp_minus),
+        bernoulli_kl(lp_minus.clamp_min(-1e30), lp_minus.clamp_min(-1e30) + log_down),
+        torch.zeros_like(lp_minus),
+    )
+    delta = torch.maximum(kl_up, kl_down).nan_to_num(0.0).to(log_prob.dtype)
+    return delta.clamp_min(torch.finfo(log_prob.dtype).tiny)
+
+
+# --------------------------------------------------------------------------------------
+# Diagonal Gaussian actions
+# --------------------------------------------------------------------------------------
+
+
+def gaussian_family_kl(tau: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """KL(N(0, I) || N(tau z, diag((1-tau)(1+tau z^2)))) of the optimal family.
+
+    In whitened coordinates the old policy is N(0, I); the Lagrangian of Eq. 3 solved per
+    dimension gives the new policies ``mu_i = tau z_i``,
+    ``sigma_i^2 = (1-tau)(1+tau z_i^2)`` for ``tau in (-1/max z_i^2, 1)``. This is their
+    KL divergence from the old policy, summed over the action dimension.
+
+    Args:
+        tau: family parameter, shape ``z.shape[:-1]`` (or broadcastable).
+        z: whitened action, shape ``[..., d]``.
+
+    Example:
+        >>> import torch
+        >>> round(gaussian_family_kl(torch.tensor(0.1), torch.tensor([1.0, 2.0])).item(), 6)
+        0.03333
+    """
+    kl, _ = _gaussian_kl_and_grad(tau, z * z)
+    return kl
+
+
+def _gaussian_kl_and_grad(tau: torch.Tensor, z2: torch.Tensor):
+    t = tau.unsqueeze(-1)
+    tz2 = t * z2
+    s = (1 - t) * (1 + tz2)
+    ds = z2 - 1 - 2 * tz2
+    kl = 0.5 * (torch.log1p(-t) + torch.log1p(tz2) + (1 + t * tz2) / s - 1)
+    # d KL / d tau = tau/2 (s'^2 / s^2 + 2 z^2 / s): the sign of tau, as it must be
+    grad = 0.5 * t * (ds * ds / (s * s) + 2 * z2 / s)
+    return kl.sum(-1), grad.sum(-1)
+
+
+def _gaussian_family_log_ratio(tau: torch.Tensor, z2: torch.Tensor) -> torch.Tensor:
+    t = tau.unsqueeze(-1)
+    tz2 = t * z2
+    log_s = torch.log1p(-t) + torch.log1p(tz2)
+    return (-0.5 * log_s + 0.5 * z2 * t * (1 + z2) / (1 + tz2)).sum(-1)
+
+
+def _gaussian_roots(z2: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(tau_-, tau_+)`` with ``KL(tau) = delta`` on each side of 0: Newton in a bracket.
+
+    KL is increasing in |tau| on each side and blows up at the ends of the family
+    (tau -> 1 and tau -> -1/max z^2). Newton starts from the quadratic estimate
+    ``KL ~ tau^2/4 sum(z^4 + 1)``; a step that leaves the current bracket
+    ``[inner, outer]`` is replaced by bisection, so the iterate never leaves the domain.
+    Both sides run as one stacked batch to halve the kernel launches.
+    """
+    start = 2 * torch.sqrt(delta / (z2 * z2 + 1).sum(-1))
+    # -1/m, or -inf when every z_i = 0 (the range then only widens the variance)
+    pole_low = -1 / z2.amax(-1)
+    outer = torch.stack([pole_low, torch.ones_like(pole_low)])
+    inner = torch.zeros_like(outer)
+    tau = torch.stack([torch.maximum(-start, 0.5 * pole_low), torch.clamp(start, max=0.5)])
+    z2 = z2.expand(2, *z2.shape)
+    for _ in range(_GAUSSIAN_NEWTON_STEPS):
+        kl, grad = _gaussian_kl_and_grad(tau, z2)
+        beyond = kl > delta
+        outer = torch.where(beyond, tau, outer)
+        inner = torch.where(beyond, inner, tau)
+        newton = tau - (kl - delta) / grad
+        inside = (newton - inner) * (newton - outer) <= 0
+        finite_outer = torch.where(torch.isinf(outer), 2 * tau - 1, outer)
+        tau = torch.where(inside, newton, 0.5 * (inner + finite_outer))
+    return tau[0], tau[1]
+
+
+def gaussian_log_bounds(
+    z: torch.Tensor,
+    delta: float | torch.Tensor,
+    method: str = "exact",
+    *,
+    validate: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Log clipping range of TRGPPO for a diagonal Gaussian policy, before truncation (Eq. 3).
+
+    The old policy is whitened to N(0, I): ``z_i = (x_i - loc_i) / scale_i`` with ``x``
+    the pre-squash action (a tanh squash changes neither the ratio nor the KL). The
+    optimal new policies of Eq. 3 form the one-parameter family of
+    :func:`gaussian_family_kl`; each side of ``tau = 0`` holds one root of
+    ``KL(tau) = delta`` and the log ratio there is the bound:
+
+    .. math::
+
+        \\log r(\\tau) = \\sum_i -\\tfrac12 \\log\\big((1-\\tau)(1+\\tau z_i^2)\\big)
+          + \\tfrac12 z_i^2 \\tau \\frac{1+z_i^2}{1+\\tau z_i^2}
+
+    Args:
+        z: whitened pre-squash action, shape ``[..., d]`` with ``d >= 1``.
+        delta: trust-region radius, a positive float or a tensor broadcasting against
+            ``z.shape[:-1]``.
+        method: ``"exact"`` (default): the exact solution above. ``"isotropic"``: the
+            reduction of the paper's released code, ``rho = ||z|| / sqrt(d)``, the 1-D
+            problem at ``z = rho`` with budget ``delta / d``, the ratio raised to the power
+            ``d``; exact for ``d = 1`` and equal ``|z_i|``, otherwise narrower.
+        validate: check the inputs (one host synchronisation).
+
+    Returns:
+        ``(log_low, log_high)`` of shape ``z.shape[:-1]`` (broadcast with ``delta``), in
+        ``z``'s dtype and device.
+
+    Raises:
+        ValueError: bad ``delta``, ``method``, NaN/infinite ``z`` or ``z`` without an
+            action dimension.
+
+    Example:
+        >>> import torch
+        >>> z = torch.tensor([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]])
+        >>> log_low, log_high = gaussian_log_bounds(z, 0.05)
+        >>> log_high.exp()  # two standard deviations out, the range is wider
+        tensor([1.4497, 2.2945])
+    """
+    _check_finite("z", z, validate)
+    if z.ndim < 1 or z.shape[-1] < 1:
+        raise ValueError(
+            f"z must have a trailing action dimension of size >= 1, got shape {tuple(z.shape)}."
+        )
+    if method not in ("exact", "isotropic"):
+        raise ValueError(f"method must be 'exact' or 'isotropic', got {method!r}.")
+    out_dtype = z.dtype
+    dtype = _compute_dtype(out_dtype, z.device)
+    zc = z.to(dtype).clamp(-_MAX_ABS_Z, _MAX_ABS_Z)
+    delta_t = _check_delta(delta, zc, validate)
+    d = zc.shape[-1]
+    if method == "isotropic":
+        z2 = (zc * zc).mean(-1, keepdim=True)
+        delta_t = delta_t / d
+        scale = d
+    else:
+        z2 = zc * zc
+        scale = 1
+    batch_shape = torch.broadcast_shapes(z2.shape[:-1], delta_t.shape)
+    z2 = z2.expand(*batch_shape, z2.shape[-1])
+    delta_t = delta_t.expand(batch_shape)
+    tau_low, tau_up = _gaussian_roots(z2, delta_t)
+    log_high = scale * _gaussian_family_log_ratio(tau_up, z2)
+    log_low = scale * _gaussian_family_log_ratio(tau_low, z2)
+    return log_low.clamp(max=0.0).to(out_dtype), log_high.clamp(min=0.0).to(out_dtype)
+
+
+def gaussian_delta_from_epsilon(
+    clip_epsilon: float,
+    action_dim: int,
+    side: str = "lower",
+    rule: str = "consistent",
+) -> float:
+    """Delta that makes TRGPPO's Gaussian range equal PPO's at the mode ``z = 0``.
+
+    The range is narrowest at the mode, so matching it there keeps every other sample's
+    range at least as wide as PPO's (before truncation). With ``d = action_dim``:
+
+    * ``side="upper"``: :math:`\\delta = -\\log(1+\\epsilon) + \\frac d2((1+\\epsilon)^{2/d} - 1)`,
+      so that ``u(0) = 1 + eps``;
+    * ``side="lower"``: :math:`\\delta = -\\log(1-\\epsilon) + \\frac d2((1-\\epsilon)^{2/d} - 1)`,
+      so that ``l(0) = 1 - eps`` (the larger of the two);
+    * ``rule="reference"``: the formula of the paper's released code,
+      :math:`\\frac d2(-L + e^L - 1)` with :math:`L = -2\\log(1-\\epsilon)/d`, which matches
+      the lower side with the reverse KL (new || old); kept to reproduce the paper.
+
+    This is the continuous-action counterpart of the discrete rule of Section 5.2.
+
+    Args:
+        clip_epsilon: PPO's :math:`\\epsilon` in (0, 1).
+        action_dim: the action dimension ``d >= 1``.
+        side: ``"lower"`` or ``"upper"`` (ignored by ``rule="reference"``).
+        rule: ``"consistent"`` or ``"reference"``.
+
+    Example:
+        >>> round(gaussian_delta_from_epsilon(0.2, 1), 4), round(
+        ...     gaussian_delta_from_epsilon(0.2, 1, rule="reference"), 4)
+        (0.0431, 0.0581)
+    """
+    _check_epsilon(clip_epsilon)
+    if isinstance(action_dim, bool) or not isinstance(action_dim, int) or action_dim < 1:
+        raise ValueError(f"action_dim must be a positive integer, got {action_dim!r}.")
+    d = action_dim
+    if rule == "reference":
+        big_l = -2 * math.log1p(-clip_epsilon) / d
+        return d * (-big_l + math.expm1(big_l)) / 2
+    if rule != "consistent":
+        raise ValueError(f"rule must be 'consistent' or 'reference', got {rule!r}.")
+    if side == "upper":
+        r = 1 + clip_epsilon
+    elif side == "lower":
+        r = 1 - clip_epsilon
+    else:
+        raise ValueError(f"side must be 'lower' or 'upper', got {side!r}.")
+    return -math.log(r) + d / 2 * math.expm1(2 / d * math.log(r))
+
+
+# --------------------------------------------------------------------------------------
+# Truncation
+# --------------------------------------------------------------------------------------
+
+
+def _check_epsilon(clip_epsilon) -> None:
+    if isinstance(clip_epsilon, torch.Tensor):
+        clip_epsilon = float(clip_epsilon)
+    if not (isinstance(clip_epsilon, (int, float)) and 0 < clip_epsilon < 1):
+        raise ValueError(f"clip_epsilon must lie in (0, 1), got {clip_epsilon!r}.")
+
+
+def truncate_log_bounds(
+    log_low: torch.Tensor,
+    log_high: torch.Tensor,
+    clip_epsilon: float | torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """PPO's truncation of the TRGPPO range (Section 4.1, after Eq. 3).
+
+    :math:`l^{\\delta,\\epsilon} = \\min(l^\\delta, 1-\\epsilon)`,
+    :math:`u^{\\delta,\\epsilon} = \\max(u^\\delta, 1+\\epsilon)`, in log space, so the
+    range is never narrower than PPO's.
+
+    Args:
+        log_low: :math:`\\log l^\\delta`, any shape.
+        log_high: :math:`\\log u^\\delta`, same shape.
+        clip_epsilon: PPO's :math:`\\epsilon` in (0, 1), a float or 0-d tensor.
+
+    Example:
+        >>> import torch
+        >>> low, high = truncate_log_bounds(
+        ...     torch.tensor([-0.1, -0.5]), torch.tensor([0.1, 0.5]), 0.2)
+        >>> high.exp()
+        tensor([1.2000, 1.6487])
+    """
+    eps = torch.as_tensor(clip_epsilon, dtype=log_low.dtype, device=log_low.device)
+    return (
+        torch.minimum(log_low, torch.log1p(-eps)),
+        torch.maximum(log_high, torch.log1p(eps)),
+    )

@@ -1,0 +1,268 @@
+"""``TRGClipPPOLoss``: TorchRL's ``ClipPPOLoss`` with TRGPPO's per-sample clipping range."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import dispatch
+from tensordict.utils import NestedKey
+from torch import distributions as D
+from torchrl.objectives import ClipPPOLoss
+
+from torchrl_trgppo.kl2clip import truncate_log_bounds
+from torchrl_trgppo.modules import (
+    _gaussian_parts,
+    check_trgppo_settings,
+    is_discrete,
+    old_distribution,
+    trgppo_log_bounds,
+)
+
+__all__ = ["TRGClipPPOLoss", "policy_kl"]
+
+_STAT_KEYS = (
+    "clip_upper_mean",
+    "clip_upper_max",
+    "clip_lower_mean",
+    "clip_lower_min",
+    "clip_wider_fraction",
+    "kl_mean",
+    "kl_max",
+)
+
+
+def policy_kl(old: D.Distribution, new: D.Distribution) -> torch.Tensor:
+    """Per-state KL, the paper's :math:`D^s_{KL}(\\pi_{old}, \\pi)` (Section 4.1).
+
+    Exact for categorical policies and for diagonal Gaussians, tanh-squashed or not (the
+    squash is a bijection and leaves the divergence unchanged).
+
+    Returns:
+        A tensor of the policies' batch shape.
+    """
+    if is_discrete(old):
+        return D.kl_divergence(old, new)
+    loc0, scale0, _ = _gaussian_parts(old)
+    loc1, scale1, _ = _gaussian_parts(new)
+    var_ratio = (scale0 / scale1).pow(2)
+    kl = 0.5 * (var_ratio + ((loc1 - loc0) / scale1).pow(2) - 1 - var_ratio.log())
+    return kl.sum(-1)
+
+
+class TRGClipPPOLoss(ClipPPOLoss):
+    """Trust Region-Guided PPO loss (Wang et al., NeurIPS 2019), a drop-in ``ClipPPOLoss``.
+
+    PPO clips the ratio :math:`r_t = \\pi(a_t|s_t)/\\pi_{old}(a_t|s_t)` to the constant
+    range :math:`[1-\\epsilon, 1+\\epsilon]`. TRGPPO gives every sample its own range, the
+    extreme ratios any policy within the per-state trust region
+    :math:`D_{KL}(\\pi_{old} \\| \\pi) \\le \\delta` can reach (Eq. 3), truncated so it is never
+    narrower than PPO's:
+
+    .. math::
+
+        L(\\theta) = -\\mathbb{E}_t\\Big[\\min\\big(r_t \\hat A_t,\\;
+            \\mathrm{clip}(r_t, l^{\\delta,\\epsilon}_{s_t,a_t}, u^{\\delta,\\epsilon}_{s_t,a_t})
+            \\hat A_t\\big)\\Big]
+
+    Actions the old policy disfavours get wider ranges (the paper's Lemma 2), so the policy
+    keeps exploring, while the maximal KL stays PPO's (Theorem 4).
+
+    The bounds are read from the tensordict at ``tensor_keys.log_low``/``log_high``, as
+    :class:`~torchrl_trgppo.KLToClip` writes them once per collected batch; where they are
+    missing the loss computes them itself from the stored old distribution parameters
+    (for ``delta="auto"`` on categorical policies it then applies the per-batch rule to
+    the minibatch). Everything else is ``ClipPPOLoss``: critic and value clipping, entropy
+    bonus, reductions, ``set_keys``, value estimators, functional parameters, advantage
+    normalisation.
+
+    Besides ``ClipPPOLoss``'s outputs (``clip_fraction`` now counts samples outside their
+    own range) it reports, detached: ``clip_upper_mean``/``clip_upper_max`` (of
+    :math:`u^{\\delta,\\epsilon}`), ``clip_lower_mean``/``clip_lower_min`` (of
+    :math:`l^{\\delta,\\epsilon}`), ``clip_wider_fraction`` (share of samples whose range is
+    wider than PPO's), and ``kl_mean``/``kl_max``, the mean and maximum over states of
+    :math:`D_{KL}(\\pi_{old}(\\cdot|s) \\| \\pi(\\cdot|s))` (exact when the old distribution
+    parameters are in the data, else the per-sample estimate :math:`r - 1 - \\log r`).
+
+    Args:
+        actor_network: the policy (``ProbabilisticActor``): a Gaussian (``Normal``,
+            ``IndependentNormal``, ``TanhNormal``) or categorical (``Categorical``,
+            ``OneHotCategorical``, ``MaskedCategorical``) distribution. Composite
+            distributions raise ``NotImplementedError``.
+        critic_network: the value network, as for ``ClipPPOLoss``.
+
+    Keyword Args:
+        delta (float, Tensor or "auto"): trust-region radius :math:`\\delta`; ``"auto"``
+            uses the paper's epsilon-matched rules (see :class:`~torchrl_trgppo.KLToClip`).
+            Defaults to ``"auto"``.
+        clip_epsilon (float): PPO's :math:`\\epsilon`, the truncation range. Defaults to 0.2.
+        method (str): ``"exact"`` (default) or ``"isotropic"`` (the paper's reduction).
+        validate (bool): check the bound inputs for NaN/infinite values. Defaults to True.
+        **kwargs: every other ``ClipPPOLoss`` argument.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import NormalParamExtractor, TensorDictModule
+        >>> from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
+        >>> net = TensorDictModule(
+        ...     torch.nn.Sequential(torch.nn.Linear(3, 4), NormalParamExtractor()),
+        ...     ["observation"], ["loc", "scale"])
+        >>> actor = ProbabilisticActor(net, ["loc", "scale"], distribution_class=TanhNormal,
+        ...                            return_log_prob=True)
+        >>> critic = ValueOperator(torch.nn.Linear(3, 1), in_keys=["observation"])
+        >>> loss = TRGClipPPOLoss(actor, critic, delta=0.05)
+        >>> with torch.no_grad():
+        ...     td = actor(TensorDict(observation=torch.randn(8, 3), batch_size=[8]))
+        >>> td["advantage"] = torch.randn(8, 1)
+        >>> td["value_target"] = torch.randn(8, 1)
+        >>> out = loss(td)
+        >>> (out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]).backward()
+        >>> bool(out["clip_upper_mean"] >= 1.2 - 1e-6)
+        True
+    """
+
+    @dataclass
+    class _AcceptedKeys(ClipPPOLoss._AcceptedKeys):
+        """ClipPPOLoss's keys plus TRGPPO's bounds.
+
+        Attributes:
+            log_low: :math:`\\log l^{\\delta,\\epsilon}` per sample. Defaults to
+                ``"clip_log_low"``.
+            log_high: :math:`\\log u^{\\delta,\\epsilon}` per sample. Defaults to
+                ``"clip_log_high"``.
+        """
+
+        log_low: NestedKey = "clip_log_low"
+        log_high: NestedKey = "clip_log_high"
+
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        actor_network=None,
+        critic_network=None,
+        *,
+        delta: float | torch.Tensor | str = "auto",
+        clip_epsilon: float = 0.2,
+        method: str = "exact",
+        validate: bool = True,
+        **kwargs,
+    ):
+        check_trgppo_settings(delta, clip_epsilon, method)
+        self._trg_bounds = None
+        self._trg_dist = None
+        super().__init__(actor_network, critic_network, clip_epsilon=clip_epsilon, **kwargs)
+        self.delta = delta
+        self.method = method
+        self.validate = validate
+
+    @property
+    def _clip_bounds(self):
+        # ClipPPOLoss.forward clamps the log-ratio to these; inside forward they are the
+        # per-sample TRGPPO bounds, shaped like the log-ratio.
+        if self._trg_bounds is not None:
+            return self._trg_bounds
+        return super()._clip_bounds
+
+    @property
+    def out_keys(self):
+        if self._out_keys is None:
+            keys = list(super().out_keys)
+            keys.extend(_STAT_KEYS)
+            self._out_keys = keys
+        return self._out_keys
+
+    @out_keys.setter
+    def out_keys(self, values):
+        self._out_keys = values
+
+    def _log_weight(self, tensordict, adv_shape):
+        out = super()._log_weight(tensordict, adv_shape)
+        self._trg_dist = (out[1], out[0].detach())
+        return out
+
+    def _bounds(self, tensordict: TensorDictBase, old_dist):
+        keys = tensordict.keys(True)
+        low_key, high_key = self.tensor_keys.log_low, self.tensor_keys.log_high
+        if low_key in keys and high_key in keys:
+            log_low, log_high = tensordict.get(low_key), tensordict.get(high_key)
+        elif low_key in keys or high_key in keys:
+            raise KeyError(
+                f"the tensordict holds only one of the TRGPPO bounds {low_key!r} and "
+                f"{high_key!r}; KLToClip writes both (or remove both to have the loss "
+                f"compute them)."
+            )
+        else:
+            if old_dist is None:
+                old_distribution(self.actor_network, tensordict)  # raises the KeyError
+            for name in ("action", "sample_log_prob"):
+                key = getattr(self.tensor_keys, name)
+                if key not in keys:
+                    raise KeyError(
+                        f"TRGClipPPOLoss needs {name} at {key!r} to compute the clipping "
+                        f"bounds; set it with loss.set_keys({name}=...)."
+                    )
+            advantage = None
+            if self.delta == "auto" and is_discrete(old_dist):
+                advantage = tensordict.get(self.tensor_keys.advantage, None)
+                if advantage is None:
+                    self.value_estimator(
+                        tensordict,
+                        params=self._cached_critic_network_params_detached,
+                        target_params=self.target_critic_network_params,
+                    )
+                    advantage = tensordict.get(self.tensor_keys.advantage)
+            log_low, log_high = trgppo_log_bounds(
+                old_dist,
+                tensordict.get(self.tensor_keys.action),
+                tensordict.get(self.tensor_keys.sample_log_prob),
+                self.delta,
+                self.clip_epsilon,
+                self.method,
+                advantage=advantage,
+                validate=self.validate,
+            )
+        log_prob = tensordict.get(self.tensor_keys.sample_log_prob)
+        if log_low.shape != log_prob.shape or log_high.shape != log_prob.shape:
+            raise ValueError(
+                f"the TRGPPO bounds at {low_key!r}/{high_key!r} have shapes "
+                f"{tuple(log_low.shape)}/{tuple(log_high.shape)}, but the log-prob has shape "
+                f"{tuple(log_prob.shape)}; they must match (one bound per sample)."
+            )
+        # idempotent for bounds KLToClip truncated with the same epsilon
+        return truncate_log_bounds(log_low.detach(), log_high.detach(), self.clip_epsilon)
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = tensordict.clone(False)
+        try:
+            old_dist = old_distribution(self.actor_network, tensordict)
+        except KeyError:
+            old_dist = None
+        log_low, log_high = self._bounds(tensordict, old_dist)
+        self._trg_bounds = (log_low.unsqueeze(-1), log_high.unsqueeze(-1))
+        try:
+            td_out = super().forward(tensordict)
+            new_dist, log_weight = self._trg_dist
+        finally:
+            self._trg_bounds = None
+            self._trg_dist = None
+        with torch.no_grad():
+            eps = self.clip_epsilon
+            high, low = log_high.exp(), log_low.exp()
+            td_out.set("clip_upper_mean", high.mean())
+            td_out.set("clip_upper_max", high.max())
+            td_out.set("clip_lower_mean", low.mean())
+            td_out.set("clip_lower_min", low.min())
+            wider = (log_high > torch.log1p(eps)) | (log_low < torch.log1p(-eps))
+            td_out.set("clip_wider_fraction", wider.to(high.dtype).mean())
+            if old_dist is not None and new_dist is not None:
+                kl = policy_kl(old_dist, new_dist)
+            else:
+                # unbiased per-sample estimate from samples of pi_old: r - 1 - log r
+                kl = torch.expm1(log_weight) - log_weight
+            td_out.set("kl_mean", kl.mean())
+            td_out.set("kl_max", kl.max())
+        return td_out

@@ -1,0 +1,391 @@
+"""``KLToClip``: per-sample TRGPPO clipping bounds as a TensorDict module.
+
+A pipeline calls it once per collected batch, like GAE, before the batch goes into the
+replay buffer. It rebuilds the old policy from the distribution parameters the collector
+stored (``loc``/``scale``, ``logits``...) and writes the truncated log clipping range of
+every sample under two keys, which :class:`~torchrl_trgppo.TRGClipPPOLoss` then reads.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import (
+    CompositeDistribution,
+    ProbabilisticTensorDictModule,
+    ProbabilisticTensorDictSequential,
+    TensorDictModuleBase,
+)
+from tensordict.utils import NestedKey
+from torch import distributions as D
+from torchrl.modules.distributions import TanhNormal
+
+from torchrl_trgppo.kl2clip import (
+    discrete_delta_from_epsilon,
+    discrete_log_bounds,
+    gaussian_delta_from_epsilon,
+    gaussian_log_bounds,
+    truncate_log_bounds,
+)
+
+__all__ = ["KLToClip", "is_discrete", "old_distribution", "trgppo_log_bounds", "whiten_action"]
+
+_DISCRETE = (D.Categorical, D.OneHotCategorical)
+
+
+def is_discrete(dist: D.Distribution) -> bool:
+    """Whether TRGPPO treats ``dist`` as a categorical policy (bounds from log-prob only)."""
+    return isinstance(dist, _DISCRETE)
+
+
+def _gaussian_parts(dist: D.Distribution):
+    """(loc, scale, squash) of a diagonal Gaussian, squash = the TanhNormal or None."""
+    squash = None
+    base = dist
+    if isinstance(dist, TanhNormal):
+        squash = dist
+        base = dist.base_dist
+    if isinstance(base, D.Independent):
+        base = base.base_dist
+    if isinstance(base, D.Normal):
+        return base.loc, base.scale, squash
+    raise NotImplementedError(
+        f"TRGPPO bounds are implemented for Normal, IndependentNormal, TanhNormal and "
+        f"categorical policies; got {type(dist).__name__}. Implement the bounds for it or "
+        f"use one of those distribution classes."
+    )
+
+
+def whiten_action(dist: D.Distribution, action: torch.Tensor) -> torch.Tensor:
+    """The whitened pre-squash action ``z = (x - loc) / scale`` of a Gaussian policy.
+
+    For TorchRL's ``TanhNormal`` the action is first mapped back from ``[low, high]`` to
+    ``(-1, 1)`` and un-squashed with ``atanh`` in float64. An action stored exactly at a
+    limit (tanh saturated in the action's dtype) is pulled in by one unit of that dtype's
+    precision, the most the stored action can tell about ``x``.
+
+    Args:
+        dist: the old policy's distribution, batch shape ``B`` and event shape ``[d]``
+            (or a ``Normal`` of shape ``B + [d]``).
+        action: the stored action, shape ``B + [d]``.
+
+    Returns:
+        ``z`` of shape ``B + [d]`` in ``action``'s dtype.
+    """
+    loc, scale, squash = _gaussian_parts(dist)
+    x = action.to(torch.float64)
+    if squash is not None:
+        low = torch.as_tensor(squash.low, device=x.device).to(torch.float64)
+        high = torch.as_tensor(squash.high, device=x.device).to(torch.float64)
+        y = (x - (high + low) / 2) / ((high - low) / 2)
+        limit = 1 - torch.finfo(action.dtype).eps
+        x = torch.atanh(y.clamp(-limit, limit))
+    z = (x - loc.to(torch.float64)) / scale.to(torch.float64)
+    return z.to(action.dtype)
+
+
+def _prob_module(actor) -> ProbabilisticTensorDictModule:
+    if isinstance(actor, ProbabilisticTensorDictModule):
+        return actor
+    if isinstance(actor, ProbabilisticTensorDictSequential):
+        for module in reversed(list(actor.modules())):
+            if isinstance(module, ProbabilisticTensorDictModule):
+                return module
+    raise TypeError(
+        f"actor_network must be a tensordict.nn ProbabilisticTensorDictModule or "
+        f"ProbabilisticTensorDictSequential (e.g. torchrl's ProbabilisticActor); got "
+        f"{type(actor).__name__}."
+    )
+
+
+def old_distribution(actor, tensordict: TensorDictBase) -> D.Distribution:
+    """Rebuild the behaviour policy from the parameters stored in ``tensordict``.
+
+    Uses the actor's last probabilistic module (its distribution class and keyword
+    arguments) without running any network, so the result is the policy that collected
+    the data, not the current one.
+
+    Raises:
+        KeyError: a distribution parameter the module reads is not in ``tensordict``.
+        NotImplementedError: composite (multi-head) distributions.
+    """
+    module = _prob_module(actor)
+    missing = [key for key in module.in_keys if key not in tensordict.keys(True)]
+    if missing:
+        raise KeyError(
+            f"TRGPPO needs the old policy's distribution parameters {missing} in the "
+            f"tensordict (the in_keys of the actor's probabilistic module). Keep them in the "
+            f"collected data (the collector does by default) or run KLToClip before they "
+            f"are dropped."
+        )
+    dist = module.get_dist(tensordict)
+    if isinstance(dist, CompositeDistribution):
+        raise NotImplementedError(
+            "TRGPPO clipping bounds for composite (multi-head) action distributions are not "
+            "implemented: each head would need its own trust region. Use ClipPPOLoss or a "
+            "single-head policy."
+        )
+    return dist
+
+
+def resolve_delta(
+    delta,
+    dist: D.Distribution,
+    clip_epsilon: float,
+    method: str,
+    log_prob: torch.Tensor | None = None,
+    advantage: torch.Tensor | None = None,
+):
+    """The numeric delta for ``delta="auto"`` (the paper's epsilon-matched rules) or as given.
+
+    Discrete: the per-batch rule of Section 5.2 (needs ``log_prob`` and ``advantage``).
+    Gaussian: the mode-matched lower-side rule, with the reference code's formula for
+    ``method="isotropic"`` so that that setting reproduces the paper as published.
+    """
+    if not (isinstance(delta, str) and delta == "auto"):
+        return delta
+    if is_discrete(dist):
+        if advantage is None:
+            raise KeyError(
+                "delta='auto' for a categorical policy uses the paper's per-batch rule, "
+                "which needs the advantage: run the value estimator (GAE) before "
+                "KLToClip, or set a numeric delta."
+            )
+        return discrete_delta_from_epsilon(log_prob, advantage, clip_epsilon)
+    action_dim = dist.event_shape[-1] if len(dist.event_shape) else dist.batch_shape[-1]
+    rule = "reference" if method == "isotropic" else "consistent"
+    return gaussian_delta_from_epsilon(clip_epsilon, int(action_dim), "lower", rule)
+
+
+def trgppo_log_bounds(
+    dist: D.Distribution,
+    action: torch.Tensor,
+    log_prob: torch.Tensor,
+    delta,
+    clip_epsilon: float | torch.Tensor,
+    method: str = "exact",
+    advantage: torch.Tensor | None = None,
+    validate: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Truncated TRGPPO log clipping range (Eq. 3 and its truncation) for stored samples.
+
+    Args:
+        dist: the old (behaviour) policy, see :func:`old_distribution`.
+        action: the stored action.
+        log_prob: the stored :math:`\\log\\pi_{old}(a|s)`, batch shape ``B``.
+        delta: a positive float or tensor, or ``"auto"`` (see :func:`resolve_delta`).
+        clip_epsilon: PPO's :math:`\\epsilon`, used for the truncation and ``"auto"``.
+        method: ``"exact"`` or ``"isotropic"`` (Gaussian policies only).
+        advantage: needed by ``delta="auto"`` for categorical policies.
+        validate: check inputs (one host synchronisation per call).
+
+    Returns:
+        ``(log_low, log_high)`` of shape ``B``, truncated so the range contains PPO's.
+    """
+    eps = float(clip_epsilon)
+    delta = resolve_delta(delta, dist, eps, method, log_prob, advantage)
+    if is_discrete(dist):
+        log_low, log_high = discrete_log_bounds(log_prob, delta, validate=validate)
+    else:
+        z = whiten_action(dist, action)
+        log_low, log_high = gaussian_log_bounds(z, delta, method, validate=validate)
+        if log_low.shape != log_prob.shape:
+            raise ValueError(
+                f"the Gaussian bounds have shape {tuple(log_low.shape)} but the stored "
+                f"log-prob has shape {tuple(log_prob.shape)}: the policy's log-prob must sum "
+                f"over the action dimension (use IndependentNormal/TanhNormal, or Normal "
+                f"with a summed log-prob)."
+            )
+    return truncate_log_bounds(log_low, log_high, clip_epsilon)
+
+
+class KLToClip(TensorDictModuleBase):
+    """Writes TRGPPO's per-sample clipping range into a collected batch.
+
+    For every sample it reads the behaviour policy's stored distribution parameters, the
+    action and its log-probability, and writes the log of the truncated clipping range
+    :math:`(\\log l^{\\delta,\\epsilon}_{s,a}, \\log u^{\\delta,\\epsilon}_{s,a})`
+    (paper, Eq. 3 and the truncation after it):
+
+    .. math::
+
+        l^\\delta_{s,a} = \\min_\\pi \\Big\\{\\frac{\\pi(a|s)}{\\pi_{old}(a|s)} :
+            D_{KL}(\\pi_{old}(\\cdot|s) \\,\\|\\, \\pi(\\cdot|s)) \\le \\delta\\Big\\},\\quad
+        l^{\\delta,\\epsilon} = \\min(l^\\delta, 1-\\epsilon),\\;
+        u^{\\delta,\\epsilon} = \\max(u^\\delta, 1+\\epsilon)
+
+    Gaussian policies (``Normal``, ``IndependentNormal``, ``TanhNormal`` with any
+    ``low``/``high``) use :func:`~torchrl_trgppo.gaussian_log_bounds` on the whitened
+    (un-squashed) action; categorical ones (``Categorical``, ``OneHotCategorical``,
+    ``MaskedCategorical``) use :func:`~torchrl_trgppo.discrete_log_bounds` on the stored
+    log-probability alone.
+
+    Call it once per collected batch, after the value estimator (``delta="auto"`` on a
+    categorical policy uses the advantage) and before the batch is split into minibatches.
+
+    Args:
+        actor_network: the policy, a ``ProbabilisticActor`` or any tensordict.nn
+            probabilistic module; only its distribution class and keys are used.
+
+    Keyword Args:
+        delta (float, Tensor or "auto"): the trust-region radius :math:`\\delta`. ``"auto"``
+            uses the paper's epsilon-matched rules: the per-batch rule of Section 5.2 for
+            categorical policies, and for Gaussian ones the rule that matches PPO's lower
+            ratio at the mode (the reference code's formula for ``method="isotropic"``).
+            Defaults to ``"auto"``.
+        clip_epsilon (float): PPO's :math:`\\epsilon`, for the truncation and ``"auto"``.
+            Defaults to 0.2.
+        method (str): ``"exact"`` (default) or ``"isotropic"``, the paper's reduction.
+        validate (bool): check the inputs for NaN/infinite values. Defaults to ``True``.
+
+    Keys (change with :meth:`set_keys`): ``action`` ("action"), ``sample_log_prob``
+    (the actor's log-prob key), ``advantage`` ("advantage"), and the outputs
+    ``log_low`` ("clip_log_low") and ``log_high`` ("clip_log_high").
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import NormalParamExtractor, TensorDictModule
+        >>> from torchrl.modules import ProbabilisticActor, TanhNormal
+        >>> net = TensorDictModule(
+        ...     torch.nn.Sequential(torch.nn.Linear(3, 4), NormalParamExtractor()),
+        ...     ["observation"], ["loc", "scale"])
+        >>> actor = ProbabilisticActor(net, ["loc", "scale"], distribution_class=TanhNormal,
+        ...                            return_log_prob=True)
+        >>> with torch.no_grad():
+        ...     td = actor(TensorDict(observation=torch.randn(10, 3), batch_size=[10]))
+        >>> td = KLToClip(actor, delta=0.05)(td)
+        >>> td["clip_log_high"].shape
+        torch.Size([10])
+        >>> bool((td["clip_log_high"].exp() >= 1.2 - 1e-6).all())
+        True
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Tensordict keys KLToClip reads and writes.
+
+        Attributes:
+            action: the stored action. Defaults to ``"action"``.
+            sample_log_prob: the stored log-probability of the action. Defaults to the
+                actor's log-prob key.
+            advantage: read only by ``delta="auto"`` on categorical policies.
+                Defaults to ``"advantage"``.
+            log_low: output, :math:`\\log l^{\\delta,\\epsilon}`. Defaults to
+                ``"clip_log_low"``.
+            log_high: output, :math:`\\log u^{\\delta,\\epsilon}`. Defaults to
+                ``"clip_log_high"``.
+        """
+
+        action: NestedKey = "action"
+        sample_log_prob: NestedKey = "action_log_prob"
+        advantage: NestedKey = "advantage"
+        log_low: NestedKey = "clip_log_low"
+        log_high: NestedKey = "clip_log_high"
+
+    default_keys = _AcceptedKeys
+
+    def __init__(
+        self,
+        actor_network,
+        *,
+        delta: float | torch.Tensor | str = "auto",
+        clip_epsilon: float = 0.2,
+        method: str = "exact",
+        validate: bool = True,
+    ):
+        super().__init__()
+        self._prob_module = _prob_module(actor_network)
+        check_trgppo_settings(delta, clip_epsilon, method)
+        self.delta = delta
+        self.clip_epsilon = float(clip_epsilon)
+        self.method = method
+        self.validate = validate
+        self.tensor_keys = self._AcceptedKeys()
+        keys = {}
+        try:
+            keys["sample_log_prob"] = self._prob_module.log_prob_key
+            keys["action"] = self._prob_module.dist_sample_keys[0]
+        except (AttributeError, IndexError):
+            pass
+        self.set_keys(**keys)
+
+    def set_keys(self, **kwargs) -> KLToClip:
+        """Change the tensordict keys, TorchRL style (see the class docstring)."""
+        for key, value in kwargs.items():
+            if key not in self._AcceptedKeys.__dataclass_fields__:
+                raise ValueError(
+                    f"{key} is not an accepted key of KLToClip; accepted keys are "
+                    f"{list(self._AcceptedKeys.__dataclass_fields__)}."
+                )
+            setattr(
+                self.tensor_keys,
+                key,
+                value if value is not None else getattr(self.default_keys(), key),
+            )
+        return self
+
+    @property
+    def in_keys(self):
+        keys = [
+            *self._prob_module.in_keys,
+            self.tensor_keys.action,
+            self.tensor_keys.sample_log_prob,
+        ]
+        if self.delta == "auto":
+            keys.append(self.tensor_keys.advantage)
+        return keys
+
+    @property
+    def out_keys(self):
+        return [self.tensor_keys.log_low, self.tensor_keys.log_high]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        keys = tensordict.keys(True)
+        for name in ("action", "sample_log_prob"):
+            key = getattr(self.tensor_keys, name)
+            if key not in keys:
+                raise KeyError(
+                    f"KLToClip needs {name} at key {key!r}, which the tensordict does not "
+                    f"hold; point it elsewhere with KLToClip.set_keys({name}=...)."
+                )
+        dist = old_distribution(self._prob_module, tensordict)
+        log_prob = tensordict.get(self.tensor_keys.sample_log_prob)
+        advantage = None
+        if self.delta == "auto" and is_discrete(dist):
+            advantage = tensordict.get(self.tensor_keys.advantage, None)
+        log_low, log_high = trgppo_log_bounds(
+            dist,
+            tensordict.get(self.tensor_keys.action),
+            log_prob,
+            self.delta,
+            self.clip_epsilon,
+            self.method,
+            advantage=advantage,
+            validate=self.validate,
+        )
+        tensordict.set(self.tensor_keys.log_low, log_low)
+        tensordict.set(self.tensor_keys.log_high, log_high)
+        return tensordict
+
+
+def check_trgppo_settings(delta, clip_epsilon, method) -> None:
+    """Fail early, naming the setting, on a bad delta, clip_epsilon or method."""
+    if isinstance(delta, str):
+        if delta != "auto":
+            raise ValueError(f"delta must be a positive number or 'auto', got {delta!r}.")
+    elif not isinstance(delta, torch.Tensor):
+        try:
+            ok = float(delta) > 0 and float(delta) < float("inf")
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise ValueError(f"delta must be a positive number or 'auto', got {delta!r}.")
+    if isinstance(clip_epsilon, (tuple, list)):
+        raise ValueError("clip_epsilon must be a single float for TRGPPO, not a tuple.")
+    if not 0 < float(clip_epsilon) < 1:
+        raise ValueError(f"clip_epsilon must lie in (0, 1), got {clip_epsilon!r}.")
+    if method not in ("exact", "isotropic"):
+        raise ValueError(f"method must be 'exact' or 'isotropic', got {method!r}.")
