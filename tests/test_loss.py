@@ -28,7 +28,9 @@ OBS, ACT, N_ACTIONS, B = 5, 3, 4, 64
 def gaussian_actor(dist_class=TanhNormal, dist_kwargs=None, seed=0):
     torch.manual_seed(seed)
     net = TensorDictModule(
-        nn.Sequential(nn.Linear(OBS, 32), nn.Tanh(), nn.Linear(32, 2 * ACT), NormalParamExtractor()),
+        nn.Sequential(
+            nn.Linear(OBS, 32), nn.Tanh(), nn.Linear(32, 2 * ACT), NormalParamExtractor()
+        ),
         ["observation"],
         ["loc", "scale"],
     )
@@ -56,7 +58,9 @@ def categorical_actor(dist_class=OneHotCategorical, seed=0):
 
 def critic(seed=1):
     torch.manual_seed(seed)
-    return ValueOperator(nn.Sequential(nn.Linear(OBS, 32), nn.Tanh(), nn.Linear(32, 1)), ["observation"])
+    return ValueOperator(
+        nn.Sequential(nn.Linear(OBS, 32), nn.Tanh(), nn.Linear(32, 1)), ["observation"]
+    )
 
 
 def batch(actor, seed=2):
@@ -242,7 +246,9 @@ def test_clip_ppo_features_keep_working():
         torch.manual_seed(0)
         out_t = trg(td.clone())
         for key in out_p.keys():
-            torch.testing.assert_close(out_t[key], out_p[key], msg=lambda m, k=key: f"{kwargs} {k}: {m}")
+            torch.testing.assert_close(
+                out_t[key], out_p[key], msg=lambda m, k=key, kw=kwargs: f"{kw} {k}: {m}"
+            )
     # advantage computed by the loss's own value estimator when missing
     td_raw = td.exclude("advantage", "value_target", "state_value")
     td_raw["next"] = TensorDict(
@@ -289,7 +295,9 @@ def test_errors_name_what_is_missing():
         trg(td.exclude("scale"))
     with pytest.raises(KeyError, match="clip_log_high"):
         trg(td.clone().set("clip_log_low", torch.zeros(B)))
-    bad2 = td.clone().update({"clip_log_low": torch.zeros(B, 2), "clip_log_high": torch.zeros(B, 2)})
+    bad2 = td.clone().update(
+        {"clip_log_low": torch.zeros(B, 2), "clip_log_high": torch.zeros(B, 2)}
+    )
     with pytest.raises(ValueError, match="shape"):
         trg(bad2)
     with pytest.raises(KeyError, match="action"):
@@ -322,7 +330,11 @@ def test_unsupported_distribution_is_named():
             a, b = x.chunk(2, -1)
             return a.exp() + 0.5, b.exp() + 0.5
 
-    net = TensorDictModule(nn.Sequential(nn.Linear(OBS, 2 * ACT), Split()), ["observation"], ["concentration1", "concentration0"])
+    net = TensorDictModule(
+        nn.Sequential(nn.Linear(OBS, 2 * ACT), Split()),
+        ["observation"],
+        ["concentration1", "concentration0"],
+    )
     actor = ProbabilisticActor(
         net,
         ["concentration1", "concentration0"],
