@@ -14,7 +14,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 
-from custom_pipeline import train  # noqa: E402
+from custom_pipeline import train
 
 
 @pytest.mark.parametrize(

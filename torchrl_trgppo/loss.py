@@ -99,6 +99,8 @@ class TRGClipPPOLoss(ClipPPOLoss):
         clip_epsilon (float): PPO's :math:`\\epsilon`, the truncation range. Defaults to 0.2.
         method (str): ``"exact"`` (default) or ``"isotropic"`` (the paper's reduction).
         validate (bool): check the bound inputs for NaN/infinite values. Defaults to True.
+        log_statistics (bool): add the clipping-range and KL statistics to the output.
+            Defaults to True; a trainer that computes them once per batch turns it off.
         **kwargs: every other ``ClipPPOLoss`` argument.
 
     Example:
@@ -148,11 +150,14 @@ class TRGClipPPOLoss(ClipPPOLoss):
         clip_epsilon: float = 0.2,
         method: str = "exact",
         validate: bool = True,
+        log_statistics: bool = True,
         **kwargs,
     ):
         check_trgppo_settings(delta, clip_epsilon, method)
-        self._trg_bounds = None
-        self._trg_dist = None
+        # per-forward scratch space, mutated in place: attribute assignment on a
+        # LossModule goes through nn.Module.__setattr__, which costs on every minibatch
+        self._trg = {"bounds": None, "dist": None}
+        self.log_statistics = log_statistics
         super().__init__(actor_network, critic_network, clip_epsilon=clip_epsilon, **kwargs)
         self.delta = delta
         self.method = method
@@ -162,15 +167,17 @@ class TRGClipPPOLoss(ClipPPOLoss):
     def _clip_bounds(self):
         # ClipPPOLoss.forward clamps the log-ratio to these; inside forward they are the
         # per-sample TRGPPO bounds, shaped like the log-ratio.
-        if self._trg_bounds is not None:
-            return self._trg_bounds
+        bounds = self._trg["bounds"]
+        if bounds is not None:
+            return bounds
         return super()._clip_bounds
 
     @property
     def out_keys(self):
         if self._out_keys is None:
             keys = list(super().out_keys)
-            keys.extend(_STAT_KEYS)
+            if self.log_statistics:
+                keys.extend(_STAT_KEYS)
             self._out_keys = keys
         return self._out_keys
 
@@ -180,11 +187,11 @@ class TRGClipPPOLoss(ClipPPOLoss):
 
     def _log_weight(self, tensordict, adv_shape):
         out = super()._log_weight(tensordict, adv_shape)
-        self._trg_dist = (out[1], out[0].detach())
+        if self.log_statistics:
+            self._trg["dist"] = (out[1], out[0].detach().clone())
         return out
 
-    def _bounds(self, tensordict: TensorDictBase, old_dist):
-        keys = tensordict.keys(True)
+    def _bounds(self, tensordict: TensorDictBase, old_dist, keys):
         low_key, high_key = self.tensor_keys.log_low, self.tensor_keys.log_high
         if low_key in keys and high_key in keys:
             log_low, log_high = tensordict.get(low_key), tensordict.get(high_key)
@@ -224,31 +231,40 @@ class TRGClipPPOLoss(ClipPPOLoss):
                 advantage=advantage,
                 validate=self.validate,
             )
-        log_prob = tensordict.get(self.tensor_keys.sample_log_prob)
-        if log_low.shape != log_prob.shape or log_high.shape != log_prob.shape:
+        batch_shape = tensordict.get(self.tensor_keys.sample_log_prob).shape
+        if log_low.shape != batch_shape or log_high.shape != batch_shape:
             raise ValueError(
                 f"the TRGPPO bounds at {low_key!r}/{high_key!r} have shapes "
                 f"{tuple(log_low.shape)}/{tuple(log_high.shape)}, but the log-prob has shape "
-                f"{tuple(log_prob.shape)}; they must match (one bound per sample)."
+                f"{tuple(batch_shape)}; they must match (one bound per sample)."
             )
         # idempotent for bounds KLToClip truncated with the same epsilon
         return truncate_log_bounds(log_low.detach(), log_high.detach(), self.clip_epsilon)
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict = tensordict.clone(False)
-        try:
-            old_dist = old_distribution(self.actor_network, tensordict)
-        except KeyError:
-            old_dist = None
-        log_low, log_high = self._bounds(tensordict, old_dist)
-        self._trg_bounds = (log_low.unsqueeze(-1), log_high.unsqueeze(-1))
+        keys = tensordict.keys(True)
+        has_bounds = self.tensor_keys.log_low in keys and self.tensor_keys.log_high in keys
+        old_dist = None
+        if not has_bounds:
+            # computing the bounds may run the value estimator: keep the input untouched
+            tensordict = tensordict.clone(False)
+        if self.log_statistics or not has_bounds:
+            try:
+                old_dist = old_distribution(self.actor_network, tensordict)
+            except KeyError:
+                pass
+        log_low, log_high = self._bounds(tensordict, old_dist, keys)
+        # fresh tensors, not views: torch.compile rejects outputs aliasing inputs here
+        self._trg["bounds"] = (log_low.unsqueeze(-1).clone(), log_high.unsqueeze(-1).clone())
         try:
             td_out = super().forward(tensordict)
-            new_dist, log_weight = self._trg_dist
+            new_dist, log_weight = self._trg["dist"] or (None, None)
         finally:
-            self._trg_bounds = None
-            self._trg_dist = None
+            self._trg["bounds"] = None
+            self._trg["dist"] = None
+        if not self.log_statistics:
+            return td_out
         with torch.no_grad():
             eps = self.clip_epsilon
             high, low = log_high.exp(), log_low.exp()

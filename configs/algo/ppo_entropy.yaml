@@ -1,0 +1,5 @@
+# PPO with an entropy bonus, one of the paper's exploration baselines
+name: ppo_entropy
+loss: ppo
+clip_epsilon: 0.2
+entropy_coeff: 0.01

@@ -1,0 +1,5 @@
+# PPO with a wider constant range, the paper's "larger clipping range" baseline
+name: ppo_wide
+loss: ppo
+clip_epsilon: 0.6
+entropy_coeff: 0.0

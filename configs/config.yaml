@@ -1,0 +1,46 @@
+# torchrl-trgppo training app. Defaults are the paper's MuJoCo settings, which are OpenAI
+# Baselines' ppo2 "mujoco" defaults: 2048 frames per batch, 10 epochs of minibatches of 64,
+# Adam 3e-4 annealed linearly to 0, gamma 0.99, GAE lambda 0.95, eps 0.2, separate 64-64
+# tanh MLPs, observation normalisation, 1M frames. Where the paper is silent we follow
+# Baselines, as noted on each line.
+defaults:
+  - _self_
+  - env: hopper
+  - algo: trgppo
+  - logger: csv
+
+seed: 0
+total_frames: 1000000
+stop_at_frames: null    # end early with a checkpoint; schedules still follow total_frames
+resume: false           # continue the run in hydra.run.dir from its checkpoint
+checkpoint_every: 102400  # frames (a multiple of the batch keeps the interval exact)
+threads: 1              # torch threads; 1 is as fast for 64-unit MLPs and lets 2 runs share 2 cores
+compile: false          # torch.compile the loss: ~10% faster updates here, after ~30 s of warm-up
+progress: true          # tqdm progress bar
+
+collector:
+  kind: fast            # fast: GymCollector (lean, in-process); torchrl: TorchRL's Collector over GymWrapper
+  num_envs: 1           # environments per batch; the paper and SB3 use 1 on MuJoCo
+
+ppo:
+  frames_per_batch: 2048
+  epochs: 10
+  minibatch_size: 64
+  lr: 3.0e-4
+  anneal_lr: true         # Baselines ppo2: lr = 3e-4 * (1 - progress)
+  gamma: 0.99
+  gae_lambda: 0.95
+  critic_coeff: 0.25      # Baselines: vf_coef 0.5 times its 0.5 * MSE
+  clip_value: true        # Baselines ppo2 clips the value update with eps
+  normalize_advantage: true  # Baselines: per minibatch
+  max_grad_norm: 0.5      # Baselines ppo2
+  hidden: [64, 64]
+
+hydra:
+  run:
+    dir: runs/${env.name}/${algo.name}/seed${seed}
+  sweep:
+    dir: runs/sweep
+    subdir: ${env.name}/${algo.name}/seed${seed}
+  job:
+    chdir: false

@@ -1,0 +1,185 @@
+"""The Hydra training app: composition, short runs, resume, reproducibility, bad configs."""
+
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from torchrl_trgppo.cli import CONFIG_DIR
+from torchrl_trgppo.trainer import ConfigError, Trainer
+
+ROOT = Path(__file__).resolve().parents[1]
+ENVS = sorted(p.stem for p in (ROOT / "configs" / "env").glob("*.yaml"))
+ALGOS = sorted(p.stem for p in (ROOT / "configs" / "algo").glob("*.yaml"))
+SMALL = ["ppo.frames_per_batch=256", "ppo.minibatch_size=64", "ppo.epochs=2", "progress=false"]
+
+
+def cfg_for(*overrides):
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+        return compose("config", overrides=list(overrides))
+
+
+def rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def run_cli(run_dir, *overrides, timeout=240):
+    cmd = [
+        sys.executable,
+        str(ROOT / "examples" / "train.py"),
+        f"hydra.run.dir={run_dir}",
+        *overrides,
+    ]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+
+
+def test_every_env_and_algo_composes():
+    assert {"hopper", "walker2d", "halfcheetah", "swimmer", "reacher", "humanoid"} <= set(ENVS)
+    assert {"invertedpendulum", "cartpole", "acrobot", "breakout", "beamrider"} <= set(ENVS)
+    assert set(ALGOS) == {
+        "trgppo",
+        "trgppo_isotropic",
+        "ppo",
+        "ppo_entropy",
+        "ppo_wide",
+        "ppo_penalty",
+    }
+    for env in ENVS:
+        for algo in ALGOS:
+            cfg = cfg_for(f"env={env}", f"algo={algo}")
+            assert cfg.env.name == env and cfg.algo.name == algo
+            assert cfg.total_frames > 0 and cfg.ppo.frames_per_batch % cfg.ppo.minibatch_size == 0
+    # the paper's settings are the defaults
+    cfg = cfg_for()
+    assert (cfg.env.id, cfg.algo.name, cfg.total_frames) == ("Hopper-v5", "trgppo", 1_000_000)
+    assert (cfg.ppo.frames_per_batch, cfg.ppo.epochs, cfg.ppo.minibatch_size) == (2048, 10, 64)
+    assert cfg_for("env=humanoid").total_frames == 20_000_000
+    assert cfg_for("env=breakout").collector.num_envs == 8
+
+
+@pytest.mark.parametrize(
+    "env,algo",
+    [("hopper", "trgppo"), ("cartpole", "trgppo"), ("cartpole", "ppo_penalty"), ("swimmer", "ppo")],
+)
+def test_a_few_iterations_end_to_end(tmp_path, env, algo):
+    cfg = cfg_for(f"env={env}", f"algo={algo}", "total_frames=768", *SMALL)
+    summary = Trainer(cfg, tmp_path).run(progress=False)
+    assert summary["frames"] == 768 and summary["complete"]
+    table = rows(tmp_path / "metrics.csv")
+    assert [int(r["iteration"]) for r in table] == [1, 2, 3]
+    for r in table:
+        for key in ("kl_max", "entropy", "clip_upper_mean", "loss_objective", "fps"):
+            assert r[key] not in ("", "nan"), key
+    if algo == "trgppo":
+        assert float(table[-1]["clip_upper_max"]) > 1.2
+    for name in ("summary.json", "learning_curve.png", "checkpoint.pt"):
+        assert (tmp_path / name).is_file()
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert state["frames"] == 768 and state["iteration"] == 3
+
+
+def test_atari_runs_a_few_steps(tmp_path):
+    cfg = cfg_for(
+        "env=breakout", "algo=trgppo", "total_frames=128", "collector.num_envs=2",
+        "ppo.frames_per_batch=64", "ppo.minibatch_size=32", "ppo.epochs=1", "progress=false",
+    )  # fmt: skip
+    summary = Trainer(cfg, tmp_path).run(progress=False)
+    assert summary["frames"] == 128
+
+
+def test_cli_main_job_command_shape(tmp_path):
+    out = run_cli(tmp_path, "total_frames=512", *SMALL)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert '"timesteps_to_threshold"' in out.stdout
+    assert len(rows(tmp_path / "metrics.csv")) == 2
+
+
+def test_same_seed_same_metrics(tmp_path):
+    tables = []
+    for k in range(2):
+        cfg = cfg_for("env=hopper", "total_frames=768", "seed=3", *SMALL)
+        Trainer(cfg, tmp_path / str(k)).run(progress=False)
+        tables.append(rows(tmp_path / str(k) / "metrics.csv"))
+    drop = {"fps", "time_s", "collect_s", "prepare_s", "update_s"}
+    strip = [[{k: v for k, v in r.items() if k not in drop} for r in t] for t in tables]
+    assert strip[0] == strip[1]
+
+
+def test_stop_at_frames_then_resume_keeps_the_schedules(tmp_path):
+    common = ["env=hopper", "total_frames=1536", "checkpoint_every=256", *SMALL]
+    Trainer(cfg_for(*common, "stop_at_frames=512"), tmp_path / "a").run(progress=False)
+    assert len(rows(tmp_path / "a" / "metrics.csv")) == 2
+    summary = Trainer(cfg_for(*common, "resume=true"), tmp_path / "a").run(progress=False)
+    assert summary["complete"]
+    Trainer(cfg_for(*common), tmp_path / "b").run(progress=False)
+    resumed, straight = rows(tmp_path / "a" / "metrics.csv"), rows(tmp_path / "b" / "metrics.csv")
+    assert [r["iteration"] for r in resumed] == [str(i) for i in range(1, 7)]
+    # the learning-rate annealing follows total_frames across the stop
+    assert [r["lr"] for r in resumed] == [r["lr"] for r in straight]
+    assert resumed[:2] == straight[:2] or [r["frames"] for r in resumed] == [
+        r["frames"] for r in straight
+    ]
+
+
+def test_sigkill_and_resume_lose_at_most_one_interval(tmp_path):
+    overrides = ["env=hopper", "total_frames=20480", "checkpoint_every=512", *SMALL]
+    cmd = [
+        sys.executable,
+        str(ROOT / "examples" / "train.py"),
+        f"hydra.run.dir={tmp_path}",
+        *overrides,
+    ]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    metrics = tmp_path / "metrics.csv"
+    while time.time() < deadline:
+        if (tmp_path / "checkpoint.pt").exists() and metrics.exists() and len(rows(metrics)) >= 5:
+            break
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    written = len(rows(metrics))
+    saved = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert written - saved["iteration"] <= 512 // 256 + 1  # at most one interval lost
+    out = run_cli(tmp_path, *overrides, "resume=true")
+    assert out.returncode == 0, out.stderr[-2000:]
+    table = rows(metrics)
+    assert [int(r["iteration"]) for r in table] == list(range(1, 81))
+    assert int(table[-1]["frames"]) == 20480
+
+
+@pytest.mark.parametrize(
+    "overrides,setting",
+    [
+        (["total_frames=0"], "total_frames"),
+        (["total_frames=-5"], "total_frames"),
+        (["ppo.minibatch_size=4096"], "ppo.minibatch_size"),
+        (["ppo.frames_per_batch=1000"], "ppo.frames_per_batch"),
+        (["algo.delta=-1"], "algo.delta"),
+        (["stop_at_frames=0"], "stop_at_frames"),
+        (["collector.kind=ray"], "collector.kind"),
+    ],
+)
+def test_bad_configuration_names_the_setting(tmp_path, overrides, setting):
+    with pytest.raises(ConfigError, match=setting.replace(".", r"\.")):
+        Trainer(cfg_for(*overrides), tmp_path)
+    assert not (tmp_path / "metrics.csv").exists()
+
+
+def test_bad_configuration_from_the_command_line(tmp_path):
+    out = run_cli(tmp_path / "x", "resume=true", timeout=60)
+    assert out.returncode == 2 and "resume" in out.stderr and "checkpoint" in out.stderr
+    out = run_cli(tmp_path / "y", "env=pacman", timeout=60)
+    assert out.returncode != 0 and "env" in out.stderr and "pacman" in out.stderr
+    out = run_cli(tmp_path / "z", "algo=sac", timeout=60)
+    assert out.returncode != 0 and "algo" in out.stderr

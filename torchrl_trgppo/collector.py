@@ -1,0 +1,204 @@
+"""A lean TorchRL collector for gymnasium environments.
+
+TorchRL's generic ``Collector`` over a ``GymEnv`` spends about 1 ms per step on
+TensorDict bookkeeping, transforms and spec checks, against 0.06 ms for the MuJoCo
+simulator itself; at the paper's one environment and 2048 steps per batch that is more
+than the whole PPO update. ``GymCollector`` is a ``torchrl.collectors.BaseCollector``
+that steps gymnasium environments directly with preallocated arrays, runs the policy
+network on plain tensors, and hands out the same TensorDict layout TorchRL's collectors
+do (``observation``, the distribution parameters, ``action``, ``action_log_prob``,
+``("next", "observation" | "reward" | "done" | "terminated" | "truncated")``), so GAE,
+``KLToClip``, replay buffers and the losses consume it unchanged.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+
+import gymnasium as gym
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import ProbabilisticTensorDictModule, TensorDictModule
+from torchrl.collectors import BaseCollector
+
+__all__ = ["GymCollector"]
+
+
+def _split_actor(actor):
+    """The actor's parameter network (a TensorDictModule) and its probabilistic module."""
+    net, prob = None, None
+    for module in actor.modules():
+        if isinstance(module, ProbabilisticTensorDictModule):
+            prob = module
+        elif isinstance(module, TensorDictModule) and net is None and module is not actor:
+            net = module
+    if net is None or prob is None:
+        raise TypeError(
+            "GymCollector needs a ProbabilisticActor built as (TensorDictModule network, "
+            "probabilistic module)."
+        )
+    return net, prob
+
+
+class GymCollector(BaseCollector):
+    """Collects ``frames_per_batch`` steps per iteration from ``num_envs`` gymnasium envs.
+
+    Args:
+        env_fns: one callable per environment returning a (seeded) gymnasium env.
+        actor: a ``ProbabilisticActor`` whose network reads ``"observation"`` and writes
+            the distribution parameters (``loc``/``scale`` for a diagonal Gaussian,
+            ``logits`` for a categorical policy).
+        frames_per_batch: steps per yielded batch, over all environments.
+        total_frames: the collector stops after this many frames (``-1``: never).
+        seed: environment ``i`` is reset with ``seed + i`` the first time.
+
+    Yields:
+        TensorDicts of batch shape ``[num_envs, frames_per_batch // num_envs]`` (time last),
+        with ``("next", "episode_return")``, the raw running return of the episode.
+    """
+
+    def __init__(
+        self,
+        env_fns: list[Callable[[], gym.Env]],
+        actor,
+        frames_per_batch: int,
+        total_frames: int = -1,
+        seed: int = 0,
+    ):
+        super().__init__()
+        if frames_per_batch % len(env_fns):
+            raise ValueError(
+                f"frames_per_batch ({frames_per_batch}) must be a multiple of the number of "
+                f"environments ({len(env_fns)})."
+            )
+        self.envs = [fn() for fn in env_fns]
+        self.actor = actor
+        self._net, self._prob = _split_actor(actor)
+        self.frames_per_batch = frames_per_batch
+        self.total_frames = total_frames
+        self.frames = 0
+        self._seed = seed
+        self._obs = None
+        space = self.envs[0].action_space
+        self.discrete = isinstance(space, gym.spaces.Discrete)
+        self._param_keys = list(self._net.out_keys)
+
+    # -- BaseCollector interface ---------------------------------------------------------
+    def set_seed(self, seed: int, static_seed: bool = False) -> int:
+        self._seed = seed
+        self._obs = None
+        return seed
+
+    def state_dict(self) -> dict:
+        return {"frames": self.frames}
+
+    def load_state_dict(self, state_dict: dict, **kwargs) -> None:
+        self.frames = int(state_dict["frames"])
+
+    def shutdown(self, *args, **kwargs) -> None:
+        for env in self.envs:
+            env.close()
+
+    def iterator(self) -> Iterator[TensorDictBase]:
+        while self.total_frames < 0 or self.frames < self.total_frames:
+            batch = self.rollout()
+            self.frames += batch.numel()
+            yield batch
+
+    # -- collection ----------------------------------------------------------------------
+    def _policy_fn(self):
+        # A traced copy of the network shares its parameters and skips nn.Module's
+        # per-call overhead, about a third of the per-step cost of a 64-unit MLP.
+        if getattr(self, "_traced", None) is None:
+            module = self._net.module
+            obs = torch.from_numpy(self._obs)
+            obs = obs.float() if obs.is_floating_point() else obs
+            try:
+                with torch.no_grad():
+                    self._traced = torch.jit.trace(module, obs, check_trace=False)
+            except Exception:  # a network jit cannot trace still runs, just slower
+                self._traced = module
+        return self._traced
+
+    def _reset(self):
+        obs = []
+        for i, env in enumerate(self.envs):
+            o, _ = env.reset(seed=self._seed + i)
+            obs.append(o)
+        self._obs = np.stack(obs)
+
+    @torch.no_grad()
+    def rollout(self) -> TensorDictBase:
+        """One batch of ``frames_per_batch`` steps, continuing the running episodes."""
+        if self._obs is None:
+            self._reset()
+        n, steps = len(self.envs), self.frames_per_batch // len(self.envs)
+        obs_buf = np.empty((n, steps, *self._obs.shape[1:]), dtype=self._obs.dtype)
+        next_buf = np.empty_like(obs_buf)
+        reward = np.empty((n, steps, 1), dtype=np.float32)
+        terminated = np.zeros((n, steps, 1), dtype=bool)
+        truncated = np.zeros((n, steps, 1), dtype=bool)
+        ep_return = np.zeros((n, steps, 1), dtype=np.float32)
+        params, actions = None, None
+        module = self._policy_fn()
+        obs = self._obs
+        envs = self.envs
+        for t in range(steps):
+            obs_buf[:, t] = obs
+            obs_t = torch.from_numpy(obs)
+            if obs_t.is_floating_point():  # MuJoCo gives float64; Atari frames stay uint8
+                obs_t = obs_t.float()
+            out = module(obs_t)
+            out = out if isinstance(out, tuple) else (out,)
+            if self.discrete:
+                action = torch.multinomial(torch.softmax(out[0], -1), 1).squeeze(-1)
+            else:
+                action = out[0] + out[1] * torch.randn_like(out[0])
+            if params is None:  # shapes known after the first forward
+                params = [torch.empty(n, steps, *v.shape[1:], dtype=v.dtype) for v in out]
+                actions = torch.empty(n, steps, *action.shape[1:], dtype=action.dtype)
+            for buf, v in zip(params, out):
+                buf[:, t] = v
+            actions[:, t] = action
+            action_np = action.numpy()
+            for i, env in enumerate(envs):
+                o, r, term, trunc, info = env.step(action_np[i])
+                reward[i, t, 0] = r
+                terminated[i, t, 0] = term
+                truncated[i, t, 0] = trunc
+                ep_return[i, t, 0] = info["raw_return"]
+                next_buf[i, t] = o
+                if term or trunc:
+                    o, _ = env.reset()
+                obs_buf_next = o
+                if n == 1:
+                    obs = obs_buf_next[None]
+                else:
+                    if i == 0:
+                        obs = np.empty_like(self._obs)
+                    obs[i] = obs_buf_next
+        self._obs = obs
+
+        td = TensorDict(
+            {
+                "observation": torch.from_numpy(obs_buf),
+                "action": actions,
+                **dict(zip(self._param_keys, params)),
+                "next": {
+                    "observation": torch.from_numpy(next_buf),
+                    "reward": torch.from_numpy(reward),
+                    "terminated": torch.from_numpy(terminated),
+                    "truncated": torch.from_numpy(truncated),
+                    "done": torch.from_numpy(terminated | truncated),
+                    "episode_return": torch.from_numpy(ep_return),
+                },
+            },
+            batch_size=[n, steps],
+        )
+        if td["observation"].is_floating_point():
+            td["observation"] = td["observation"].float()
+            td["next", "observation"] = td["next", "observation"].float()
+        # log-probs batch-wise from the stored parameters, with TorchRL's own distribution
+        td[self._prob.log_prob_key] = self._prob.get_dist(td).log_prob(td["action"])
+        return td

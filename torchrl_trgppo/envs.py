@@ -1,0 +1,205 @@
+"""Gymnasium environments with the preprocessing of OpenAI Baselines' PPO.
+
+MuJoCo and classic-control tasks get Baselines' ``VecNormalize`` semantics (running
+observation normalisation, reward scaling by the running std of the discounted return,
+both clipped to +-10). Atari tasks (ale-py ships the
+ROMs) get the usual DeepMind preprocessing: no-op reset, frame skip 4 with max-pooling,
+84x84 grayscale, 4 stacked frames, rewards clipped to their sign.
+
+Every environment reports the raw (unnormalised) running episode return in
+``info["raw_return"]``, which the collectors store so that the logged returns are the
+task's own.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+__all__ = [
+    "BaselinesNormalize",
+    "EnvSpec",
+    "RawReturn",
+    "load_normalization_state",
+    "make_gym_env",
+    "normalization_state",
+]
+
+
+@dataclass
+class EnvSpec:
+    """What a task is: its gymnasium id, family and the paper's return threshold."""
+
+    id: str
+    kind: str = "mujoco"  # mujoco | classic | atari
+    threshold: float | None = None
+    obs_norm: bool = True
+    reward_norm: bool = True
+    clip: float = 10.0
+
+
+class RawReturn(gym.Wrapper):
+    """Puts the raw running episode return and length in ``info`` (before any scaling)."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self._ret = 0.0
+        self._len = 0
+
+    def reset(self, **kwargs):
+        self._ret, self._len = 0.0, 0
+        obs, info = self.env.reset(**kwargs)
+        info["raw_return"] = 0.0
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._ret += float(reward)
+        self._len += 1
+        info["raw_return"] = self._ret
+        info["raw_length"] = self._len
+        return obs, reward, terminated, truncated, info
+
+
+class _RunningMeanStd:
+    """Running mean and variance, updated one sample at a time (Chan et al.'s merge with
+    a batch of one, as Baselines' ``RunningMeanStd`` with its initial count of 1e-4)."""
+
+    def __init__(self, shape=()):
+        self.mean = np.zeros(shape, np.float64)
+        self.var = np.ones(shape, np.float64)
+        self.count = 1e-4
+
+    def update(self, x) -> None:
+        delta = x - self.mean
+        total = self.count + 1.0
+        self.mean = self.mean + delta / total
+        self.var = (self.var * self.count + delta * delta * self.count / total) / total
+        self.count = total
+
+
+class BaselinesNormalize(gym.Wrapper):
+    """Baselines' ``VecNormalize`` for one environment.
+
+    Observations are standardised by their running mean and std and clipped to
+    ``+-clip``; rewards are divided by the running std of the discounted return and
+    clipped. gymnasium's ``NormalizeObservation``/``NormalizeReward`` do the same but
+    recompute batch moments of a single sample at every step, which costs more than the
+    MuJoCo step itself.
+    """
+
+    def __init__(
+        self,
+        env,
+        obs: bool = True,
+        reward: bool = True,
+        clip: float = 10.0,
+        gamma: float = 0.99,
+        epsilon: float = 1e-8,
+    ):
+        super().__init__(env)
+        self.obs_rms = _RunningMeanStd(env.observation_space.shape) if obs else None
+        self.ret_rms = _RunningMeanStd(()) if reward else None
+        self.ret = 0.0
+        self.clip, self.gamma, self.epsilon = clip, gamma, epsilon
+        if obs:
+            self.observation_space = gym.spaces.Box(
+                -clip, clip, env.observation_space.shape, np.float64
+            )
+
+    def _obs(self, obs):
+        if self.obs_rms is None:
+            return obs
+        self.obs_rms.update(obs)
+        out = (obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + self.epsilon)
+        return np.clip(out, -self.clip, self.clip)
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.ret = 0.0
+        return self._obs(obs), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        if self.ret_rms is not None:
+            self.ret = self.ret * self.gamma + reward
+            self.ret_rms.update(self.ret)
+            reward = reward / np.sqrt(self.ret_rms.var + self.epsilon)
+            reward = float(np.clip(reward, -self.clip, self.clip))
+            if terminated or truncated:
+                self.ret = 0.0
+        return self._obs(obs), reward, terminated, truncated, info
+
+
+class _SignReward(gym.RewardWrapper):
+    def reward(self, reward):
+        return float(np.sign(reward))
+
+
+def make_gym_env(spec: EnvSpec, seed: int) -> gym.Env:
+    """Build one seeded gymnasium environment with Baselines' preprocessing."""
+    if spec.kind == "atari":
+        import ale_py
+
+        gym.register_envs(ale_py)
+        # frameskip happens in AtariPreprocessing (with max-pooling), not in ALE
+        env = gym.make(
+            spec.id, frameskip=1, repeat_action_probability=0.0, disable_env_checker=True
+        )
+        env = RawReturn(env)
+        env = gym.wrappers.AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=84)
+        env = gym.wrappers.FrameStackObservation(env, 4)
+        env = _SignReward(env)
+    else:
+        env = gym.make(spec.id, disable_env_checker=True)
+        env = RawReturn(env)
+        if isinstance(env.action_space, gym.spaces.Box):
+            # the policy is an unbounded Gaussian, as in Baselines: the env sees it clipped
+            env = gym.wrappers.ClipAction(env)
+        if spec.obs_norm or spec.reward_norm:
+            env = BaselinesNormalize(env, spec.obs_norm, spec.reward_norm, spec.clip)
+    env.action_space.seed(seed)
+    env.observation_space.seed(seed)
+    return env
+
+
+def _find(env, cls):
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, cls):
+            return env
+        env = env.env
+    return None
+
+
+def normalization_state(env: gym.Env) -> dict[str, torch.Tensor]:
+    """The running statistics of the observation and reward normalisers, as tensors."""
+    norm = _find(env, BaselinesNormalize)
+    state = {}
+    if norm is None:
+        return state
+    for name in ("obs_rms", "ret_rms"):
+        rms = getattr(norm, name)
+        if rms is not None:
+            state[f"{name}_mean"] = torch.as_tensor(np.asarray(rms.mean, np.float64))
+            state[f"{name}_var"] = torch.as_tensor(np.asarray(rms.var, np.float64))
+            state[f"{name}_count"] = torch.tensor(float(rms.count), dtype=torch.float64)
+    state["ret"] = torch.tensor(float(norm.ret), dtype=torch.float64)
+    return state
+
+
+def load_normalization_state(env: gym.Env, state: dict[str, torch.Tensor]) -> None:
+    """Restore what :func:`normalization_state` saved."""
+    norm = _find(env, BaselinesNormalize)
+    if norm is None:
+        return
+    for name in ("obs_rms", "ret_rms"):
+        rms = getattr(norm, name)
+        if rms is not None and f"{name}_mean" in state:
+            shape = np.shape(rms.mean)
+            rms.mean = state[f"{name}_mean"].numpy().reshape(shape).copy()
+            rms.var = state[f"{name}_var"].numpy().reshape(shape).copy()
+            rms.count = float(state[f"{name}_count"])
+    norm.ret = float(state.get("ret", torch.tensor(0.0)))

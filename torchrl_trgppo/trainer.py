@@ -1,0 +1,529 @@
+"""The PPO / TRGPPO training loop of the paper's experiments, assembled from TorchRL parts.
+
+Collector -> GAE -> (KLToClip) -> replay buffer -> epochs of minibatch updates of the
+loss -> metrics, checkpoint. TRGPPO and every PPO baseline share every line but the loss
+and the ``KLToClip`` call. The configuration is any attribute-style mapping (the Hydra
+app passes its DictConfig; ``configs/config.yaml`` documents every field); nothing here
+imports Hydra.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import random
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.data.replay_buffers import SamplerWithoutReplacement
+from torchrl.objectives import ClipPPOLoss, KLPENPPOLoss
+from torchrl.objectives.value import GAE
+
+from torchrl_trgppo.checkpoint import load_checkpoint, save_checkpoint
+from torchrl_trgppo.collector import GymCollector
+from torchrl_trgppo.envs import EnvSpec, load_normalization_state, make_gym_env, normalization_state
+from torchrl_trgppo.loss import TRGClipPPOLoss, policy_kl
+from torchrl_trgppo.models import build_actor_critic
+from torchrl_trgppo.modules import KLToClip, old_distribution
+
+__all__ = ["METRIC_FIELDS", "ConfigError", "Trainer", "validate_config"]
+
+CHECKPOINT = "checkpoint.pt"
+METRIC_FIELDS = [
+    "iteration",
+    "frames",
+    "episode_return",
+    "return_mean100",
+    "episodes",
+    "entropy",
+    "kl_mean",
+    "kl_max",
+    "clip_upper_mean",
+    "clip_upper_max",
+    "clip_lower_mean",
+    "clip_lower_min",
+    "clip_wider_fraction",
+    "clip_fraction",
+    "loss_objective",
+    "loss_critic",
+    "loss_entropy",
+    "lr",
+    "fps",
+    "time_s",
+    "collect_s",
+    "prepare_s",
+    "update_s",
+]
+ALGO_LOSSES = ("trgppo", "ppo", "kl_penalty")
+COLLECTORS = ("fast", "torchrl")
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot run; the message names the setting."""
+
+
+def validate_config(cfg, run_dir: Path) -> None:
+    """Check everything that can be checked before an environment starts."""
+    ppo, algo = cfg.ppo, cfg.algo
+    if int(cfg.total_frames) <= 0:
+        raise ConfigError(f"total_frames must be positive, got {cfg.total_frames}.")
+    if cfg.stop_at_frames is not None and int(cfg.stop_at_frames) <= 0:
+        raise ConfigError(f"stop_at_frames must be positive, got {cfg.stop_at_frames}.")
+    for name in ("frames_per_batch", "epochs", "minibatch_size"):
+        if int(ppo[name]) <= 0:
+            raise ConfigError(f"ppo.{name} must be positive, got {ppo[name]}.")
+    if int(ppo.minibatch_size) > int(ppo.frames_per_batch):
+        raise ConfigError(
+            f"ppo.minibatch_size ({ppo.minibatch_size}) is larger than the batch "
+            f"(ppo.frames_per_batch = {ppo.frames_per_batch})."
+        )
+    if int(ppo.frames_per_batch) % int(ppo.minibatch_size):
+        raise ConfigError(
+            f"ppo.frames_per_batch ({ppo.frames_per_batch}) must be a multiple of "
+            f"ppo.minibatch_size ({ppo.minibatch_size})."
+        )
+    if int(ppo.frames_per_batch) % int(cfg.collector.num_envs):
+        raise ConfigError(
+            f"ppo.frames_per_batch ({ppo.frames_per_batch}) must be a multiple of "
+            f"collector.num_envs ({cfg.collector.num_envs})."
+        )
+    if int(cfg.total_frames) < int(ppo.frames_per_batch):
+        raise ConfigError(
+            f"total_frames ({cfg.total_frames}) is smaller than one batch "
+            f"(ppo.frames_per_batch = {ppo.frames_per_batch})."
+        )
+    if float(ppo.lr) <= 0:
+        raise ConfigError(f"ppo.lr must be positive, got {ppo.lr}.")
+    if algo.loss not in ALGO_LOSSES:
+        raise ConfigError(f"algo.loss must be one of {ALGO_LOSSES}, got {algo.loss!r}.")
+    if not 0 < float(algo.clip_epsilon) < 1:
+        raise ConfigError(f"algo.clip_epsilon must lie in (0, 1), got {algo.clip_epsilon}.")
+    if algo.loss == "trgppo":
+        delta = algo.delta
+        if not (delta == "auto" or (isinstance(delta, (int, float)) and 0 < delta < math.inf)):
+            raise ConfigError(f"algo.delta must be a positive number or 'auto', got {delta!r}.")
+        if algo.method not in ("exact", "isotropic"):
+            raise ConfigError(f"algo.method must be 'exact' or 'isotropic', got {algo.method!r}.")
+    if cfg.collector.kind not in COLLECTORS:
+        raise ConfigError(
+            f"collector.kind must be one of {COLLECTORS}, got {cfg.collector.kind!r}."
+        )
+    if int(cfg.checkpoint_every) <= 0:
+        raise ConfigError(f"checkpoint_every must be positive, got {cfg.checkpoint_every}.")
+    if cfg.env.kind not in ("mujoco", "classic", "atari"):
+        raise ConfigError(f"env.kind must be mujoco, classic or atari, got {cfg.env.kind!r}.")
+    if cfg.resume and not (run_dir / CHECKPOINT).is_file():
+        raise ConfigError(
+            f"resume=true but the run directory {run_dir} holds no {CHECKPOINT}; start a new "
+            f"run without resume, or point hydra.run.dir at the run to continue."
+        )
+
+
+def _set_seed(seed: int) -> None:
+    # the environments own seeded generators; torch draws actions and minibatches
+    random.seed(seed)
+    torch.manual_seed(seed)
+
+
+class Trainer:
+    """One training run: builds everything from ``cfg`` and trains, resumably.
+
+    Args:
+        cfg: the run's configuration (see ``configs/config.yaml``).
+        run_dir: where ``metrics.csv``, ``summary.json``, the plot and the checkpoint go.
+        logger: an optional TorchRL logger; every metric is also sent there.
+    """
+
+    def __init__(self, cfg, run_dir: str | os.PathLike, logger=None):
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        validate_config(cfg, self.run_dir)
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.logger = logger
+        torch.set_num_threads(int(cfg.threads))
+        _set_seed(int(cfg.seed))
+        ppo, algo = cfg.ppo, cfg.algo
+        self.spec = EnvSpec(
+            id=cfg.env.id,
+            kind=cfg.env.kind,
+            threshold=cfg.env.threshold,
+            obs_norm=bool(cfg.env.obs_norm),
+            reward_norm=bool(cfg.env.reward_norm),
+        )
+        self.total_frames = int(cfg.total_frames)
+        self.stop_at = int(cfg.stop_at_frames) if cfg.stop_at_frames is not None else None
+        self.frames_per_batch = int(ppo.frames_per_batch)
+
+        probe = make_gym_env(self.spec, int(cfg.seed))
+        self.actor, self.critic = build_actor_critic(
+            probe.observation_space.shape,
+            probe.action_space,
+            hidden=list(ppo.hidden),
+            atari=self.spec.kind == "atari",
+        )
+        probe.close()
+        self.collector = self._make_collector()
+        self.gae = GAE(
+            gamma=float(ppo.gamma),
+            lmbda=float(ppo.gae_lambda),
+            value_network=self.critic,
+            average_gae=False,
+        )
+        common = {
+            "entropy_bonus": float(algo.entropy_coeff) > 0,
+            "entropy_coeff": float(algo.entropy_coeff),
+            "critic_coeff": float(ppo.critic_coeff),
+            "loss_critic_type": "l2",
+            "normalize_advantage": bool(ppo.normalize_advantage),
+            "functional": False,
+        }
+        self.kl_to_clip = None
+        eps = float(algo.clip_epsilon)
+        if algo.loss == "kl_penalty":
+            self.loss = KLPENPPOLoss(
+                self.actor, self.critic, dtarg=float(algo.dtarg), beta=float(algo.beta), **common
+            )
+        else:
+            clip_value = eps if bool(ppo.clip_value) else None
+            if algo.loss == "trgppo":
+                self.loss = TRGClipPPOLoss(
+                    self.actor,
+                    self.critic,
+                    delta=algo.delta,
+                    clip_epsilon=eps,
+                    method=algo.method,
+                    clip_value=clip_value,
+                    log_statistics=False,  # _policy_stats computes them once per batch
+                    **common,
+                )
+                self.kl_to_clip = KLToClip(
+                    self.actor, delta=algo.delta, clip_epsilon=eps, method=algo.method
+                )
+            else:
+                self.loss = ClipPPOLoss(
+                    self.actor, self.critic, clip_epsilon=eps, clip_value=clip_value, **common
+                )
+        self.loss_fn = torch.compile(self.loss) if bool(cfg.compile) else self.loss
+        self.params = list(self.loss.parameters())
+        # fused: one kernel for all parameters (CPU and CUDA); Baselines' Adam epsilon
+        self.optim = torch.optim.Adam(self.params, lr=float(ppo.lr), eps=1e-5, fused=True)
+        # one draw per epoch of the whole batch, without replacement, split into
+        # minibatches: the same permutation-per-epoch as Baselines at 1/32 of the calls
+        self.buffer = ReplayBuffer(
+            storage=LazyTensorStorage(self.frames_per_batch),
+            sampler=SamplerWithoutReplacement(),
+            batch_size=self.frames_per_batch,
+        )
+        self._loss_keys = None
+        self.iteration = 0
+        self.frames = 0
+        self.recent_returns: deque[float] = deque(maxlen=100)
+        self.wall_time = 0.0
+        if cfg.resume:
+            self._resume()
+
+    # -- construction ---------------------------------------------------------------------
+    def _make_collector(self):
+        cfg = self.cfg
+        seed = int(cfg.seed)
+        n = int(cfg.collector.num_envs)
+        spec = self.spec
+        fns = [lambda i=i: make_gym_env(spec, seed + 1000 * i) for i in range(n)]
+        if cfg.collector.kind == "fast":
+            return GymCollector(fns, self.actor, self.frames_per_batch, seed=seed)
+        return _TorchRLCollector(fns, self.actor, self.frames_per_batch, seed)
+
+    # -- checkpointing --------------------------------------------------------------------
+    def _state(self) -> dict:
+        return {
+            "version": 1,
+            "iteration": self.iteration,
+            "frames": self.frames,
+            "wall_time": self.wall_time,
+            "loss": self.loss.state_dict(),
+            "optimizer": self.optim.state_dict(),
+            "normalization": [normalization_state(env) for env in self.collector.envs],
+            "recent_returns": torch.tensor(list(self.recent_returns), dtype=torch.float64),
+            "rng": {"torch": torch.get_rng_state()},
+            "seed": int(self.cfg.seed),
+            "total_frames": self.total_frames,
+        }
+
+    def save(self) -> Path:
+        """Write the checkpoint atomically (temporary file, then rename)."""
+        return save_checkpoint(self._state(), self.run_dir / CHECKPOINT)
+
+    def _resume(self) -> None:
+        state = load_checkpoint(self.run_dir / CHECKPOINT)
+        if state["seed"] != int(self.cfg.seed):
+            raise ConfigError(
+                f"the checkpoint in {self.run_dir} was written with seed={state['seed']}, "
+                f"but this run asks for seed={self.cfg.seed}."
+            )
+        self.loss.load_state_dict(state["loss"])
+        self.optim.load_state_dict(state["optimizer"])
+        for env, norm in zip(self.collector.envs, state["normalization"]):
+            load_normalization_state(env, norm)
+        self.iteration = int(state["iteration"])
+        self.frames = int(state["frames"])
+        self.wall_time = float(state["wall_time"])
+        self.recent_returns.extend(state["recent_returns"].tolist())
+        torch.set_rng_state(state["rng"]["torch"])
+        # the episodes running at the checkpoint are lost: restart them, reproducibly
+        self.collector.set_seed(int(self.cfg.seed) + 7919 * self.iteration)
+        self.collector.frames = self.frames
+        self._truncate_metrics(self.iteration)
+
+    def _truncate_metrics(self, rows: int) -> None:
+        path = self.run_dir / "metrics.csv"
+        if not path.exists():
+            return
+        with path.open() as f:
+            lines = f.readlines()
+        tmp = path.with_suffix(".csv.tmp")
+        with tmp.open("w") as f:
+            f.writelines(lines[: rows + 1])
+        os.replace(tmp, path)
+
+    # -- training -------------------------------------------------------------------------
+    def _loss_inputs(self, data):
+        # only what the loss reads: every extra entry costs in each minibatch's TensorDict ops
+        if self._loss_keys is None:
+            tk = self.loss.tensor_keys
+            wanted = [*self.loss.in_keys, tk.advantage, tk.value_target, tk.value]
+            wanted += [getattr(tk, k) for k in ("log_low", "log_high") if hasattr(tk, k)]
+            present = set(data.keys(True, True))
+            self._loss_keys = [
+                k
+                for k in dict.fromkeys(wanted)
+                if k in present and not (isinstance(k, tuple) and k[0] == "next")
+            ]
+        return data.select(*self._loss_keys)
+
+    def _update(self, data) -> dict[str, float]:
+        ppo = self.cfg.ppo
+        mb = int(ppo.minibatch_size)
+        self.buffer.empty()
+        self.buffer.extend(self._loss_inputs(data))
+        keys = ("loss_objective", "loss_critic", "loss_entropy", "clip_fraction")
+        acc = {k: [] for k in keys}
+        for _ in range(int(ppo.epochs)):
+            epoch = self.buffer.sample()
+            for start in range(0, self.frames_per_batch, mb):
+                out = self.loss_fn(epoch[start : start + mb])
+                total = sum(v for k, v in out.items() if k.startswith("loss_"))
+                self.optim.zero_grad(set_to_none=True)
+                total.backward()
+                nn.utils.clip_grad_norm_(self.params, float(ppo.max_grad_norm), foreach=True)
+                self.optim.step()
+                for k in keys:
+                    if k in out.keys():
+                        acc[k].append(out[k].detach())
+        return {k: torch.stack(v).mean().item() if v else math.nan for k, v in acc.items()}
+
+    @torch.no_grad()
+    def _policy_stats(self, data, old_dist) -> dict[str, float]:
+        eps = float(self.cfg.algo.clip_epsilon)
+        new_dist = self.actor.get_dist(data.clone(False))
+        kl = policy_kl(old_dist, new_dist)
+        stats = {
+            "entropy": new_dist.entropy().mean().item(),
+            "kl_mean": kl.mean().item(),
+            "kl_max": kl.max().item(),
+        }
+        if "clip_log_high" in data.keys():
+            high, low = data["clip_log_high"], data["clip_log_low"]
+        else:  # PPO's own constant range
+            high = torch.full(kl.shape, math.log1p(eps))
+            low = torch.full(kl.shape, math.log1p(-eps))
+        stats.update(
+            clip_upper_mean=high.exp().mean().item(),
+            clip_upper_max=high.exp().max().item(),
+            clip_lower_mean=low.exp().mean().item(),
+            clip_lower_min=low.exp().min().item(),
+            clip_wider_fraction=((high > math.log1p(eps)) | (low < math.log1p(-eps)))
+            .float()
+            .mean()
+            .item(),
+        )
+        return stats
+
+    def run(self, progress: bool = True) -> dict:
+        """Train until ``total_frames`` (or ``stop_at_frames``); returns the summary."""
+        from tqdm.auto import tqdm
+
+        ppo = self.cfg.ppo
+        end = self.total_frames if self.stop_at is None else min(self.stop_at, self.total_frames)
+        metrics_path = self.run_dir / "metrics.csv"
+        new_file = not metrics_path.exists() or self.iteration == 0
+        f = metrics_path.open("w" if new_file else "a", newline="")
+        writer = csv.DictWriter(f, fieldnames=METRIC_FIELDS)
+        if new_file:
+            writer.writeheader()
+        bar = tqdm(
+            total=self.total_frames,
+            initial=self.frames,
+            unit="frame",
+            unit_scale=True,
+            disable=not progress,
+            dynamic_ncols=True,
+        )
+        ckpt_every = int(self.cfg.checkpoint_every)
+        iterator = iter(self.collector)
+        start = time.perf_counter()
+        wall_at_start, frames_at_start = self.wall_time, self.frames
+        try:
+            while self.frames < end:
+                t0 = time.perf_counter()
+                lr = float(ppo.lr)
+                if bool(ppo.anneal_lr):
+                    lr *= 1.0 - self.frames / self.total_frames
+                for group in self.optim.param_groups:
+                    group["lr"] = lr
+                batch = next(iterator)
+                t1 = time.perf_counter()
+                with torch.no_grad():
+                    self.gae(batch)
+                    if self.kl_to_clip is not None:
+                        self.kl_to_clip(batch)
+                data = batch.reshape(-1)
+                old_dist = old_distribution(self.actor, data)
+                t2 = time.perf_counter()
+                losses = self._update(data)
+                t3 = time.perf_counter()
+                stats = self._policy_stats(data, old_dist)
+
+                done = data["next", "done"].squeeze(-1)
+                finished = data["next", "episode_return"].squeeze(-1)[done].tolist()
+                self.recent_returns.extend(finished)
+                self.frames += data.numel()
+                self.iteration += 1
+                dt = time.perf_counter() - t0
+                self.wall_time = wall_at_start + time.perf_counter() - start
+                row = {
+                    "iteration": self.iteration,
+                    "frames": self.frames,
+                    "episode_return": float(np.mean(finished)) if finished else math.nan,
+                    "return_mean100": float(np.mean(self.recent_returns))
+                    if self.recent_returns
+                    else math.nan,
+                    "episodes": len(finished),
+                    **stats,
+                    **losses,
+                    "lr": lr,
+                    "fps": data.numel() / dt,
+                    "time_s": self.wall_time,
+                    "collect_s": t1 - t0,
+                    "prepare_s": t2 - t1,
+                    "update_s": t3 - t2,
+                }
+                writer.writerow(row)
+                f.flush()
+                if self.logger is not None:
+                    for k, v in row.items():
+                        if k not in ("iteration", "frames"):
+                            self.logger.log_scalar(k, v, step=self.frames)
+                bar.update(data.numel())
+                bar.set_postfix(
+                    ret=f"{row['return_mean100']:.1f}",
+                    fps=f"{(self.frames - frames_at_start) / (time.perf_counter() - start):.0f}",
+                    refresh=False,
+                )
+                if self.frames // ckpt_every != (self.frames - data.numel()) // ckpt_every:
+                    self.save()
+            self.save()
+        finally:
+            bar.close()
+            f.close()
+        return self.finish()
+
+    def finish(self) -> dict:
+        """Write ``summary.json`` and the learning-curve PNG from ``metrics.csv``."""
+        from torchrl_trgppo.report import plot_learning_curve, summarize_metrics
+
+        summary = summarize_metrics(
+            self.run_dir / "metrics.csv",
+            total_frames=self.total_frames,
+            threshold=self.spec.threshold,
+        )
+        summary.update(
+            env=self.cfg.env.name,
+            algo=self.cfg.algo.name,
+            seed=int(self.cfg.seed),
+            total_frames=self.total_frames,
+            complete=self.frames >= self.total_frames,
+        )
+        tmp = self.run_dir / "summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=2) + "\n")
+        os.replace(tmp, self.run_dir / "summary.json")
+        plot_learning_curve(
+            self.run_dir / "metrics.csv",
+            self.run_dir / "learning_curve.png",
+            title=f"{self.cfg.algo.name} on {self.cfg.env.id} (seed {self.cfg.seed})",
+            threshold=self.spec.threshold,
+        )
+        return summary
+
+
+class _TorchRLCollector:
+    """TorchRL's own ``Collector`` over ``GymWrapper`` environments (``collector.kind=torchrl``).
+
+    Slower per step than :class:`GymCollector` but any TorchRL transform or collector
+    option applies. It keeps the gymnasium envs in-process so their normalisation
+    statistics are checkpointed like the fast collector's.
+    """
+
+    def __init__(self, fns, actor, frames_per_batch, seed):
+        from torchrl.collectors import Collector
+        from torchrl.envs import GymWrapper, SerialEnv, TransformedEnv
+        from torchrl.envs.gym_like import default_info_dict_reader
+
+        self.envs = [fn() for fn in fns]
+        self._seed = seed
+        self.frames = 0
+
+        def wrap(env):
+            wrapped = GymWrapper(env, categorical_action_encoding=True)
+            reader = default_info_dict_reader(["raw_return"])
+            wrapped.set_info_dict_reader(reader)
+            return wrapped
+
+        wrapped = [wrap(env) for env in self.envs]
+        base = (
+            wrapped[0]
+            if len(wrapped) == 1
+            else SerialEnv(len(wrapped), [lambda w=w: w for w in wrapped])
+        )
+        self.env = TransformedEnv(base)
+        self._collector_cls = Collector
+        self.actor = actor
+        self.frames_per_batch = frames_per_batch
+        self._collector = None
+
+    def set_seed(self, seed):
+        self._seed = seed
+        self._collector = None
+
+    def __iter__(self):
+        from torchrl.envs import DoubleToFloat
+
+        if self._collector is None:
+            if not any(isinstance(t, DoubleToFloat) for t in self.env.transform):
+                self.env.append_transform(DoubleToFloat())
+            self.env.set_seed(self._seed)
+            self._collector = self._collector_cls(
+                self.env, self.actor, frames_per_batch=self.frames_per_batch, total_frames=-1
+            )
+        for batch in self._collector:
+            batch.set(
+                ("next", "episode_return"), batch.get(("next", "raw_return")).float().unsqueeze(-1)
+            )
+            self.frames += batch.numel()
+            yield batch
