@@ -1,0 +1,94 @@
+"""Whole-run throughput on HalfCheetah-v5 with the paper's PPO settings, side by side.
+
+Runs, each in a fresh process and timed from process start to exit (start-up, imports
+and environment creation included), interleaved over ``--repeats`` rounds:
+
+* Stable-Baselines3 PPO with the same settings (2048 steps, 10 epochs, minibatches of
+  64, Adam 3e-4, gamma 0.99, GAE 0.95, eps 0.2, 64-64 tanh MLPs, VecNormalize);
+* this project's PPO (``examples/train.py algo=ppo``);
+* this project's TRGPPO (``examples/train.py algo=trgppo``).
+
+Prints frames/s of each and the ratios TRGPPO/SB3 and TRGPPO/PPO. One environment, as in
+the paper and SB3's default. Needs ``pip install -e ".[bench]"``.
+
+    python benchmarks/bench_throughput.py --frames 204800 --repeats 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SB3_SCRIPT = """
+import sys, torch
+import gymnasium as gym
+from stable_baselines3 import PPO
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecNormalize
+frames = int(sys.argv[1])
+env = VecNormalize(make_vec_env("HalfCheetah-v5", n_envs=1, seed=0), gamma=0.99)
+model = PPO("MlpPolicy", env, n_steps=2048, batch_size=64, n_epochs=10, learning_rate=3e-4,
+            gamma=0.99, gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, vf_coef=0.5,
+            max_grad_norm=0.5, seed=0, device="cpu", verbose=0,
+            policy_kwargs=dict(net_arch=dict(pi=[64, 64], vf=[64, 64]),
+                               activation_fn=torch.nn.Tanh))
+model.learn(total_timesteps=frames)
+"""
+
+
+def timed(cmd) -> float:
+    start = time.perf_counter()
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    elapsed = time.perf_counter() - start
+    if out.returncode:
+        sys.exit(f"{cmd[:3]} failed:\n{out.stderr[-3000:]}")
+    return elapsed
+
+
+def ours(algo: str, frames: int, workdir: str) -> list[str]:
+    return [
+        sys.executable,
+        str(ROOT / "examples" / "train.py"),
+        "env=halfcheetah",
+        f"algo={algo}",
+        f"total_frames={frames}",
+        "progress=false",
+        "logger=none",
+        f"hydra.run.dir={workdir}/{algo}",
+    ]
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=204800)
+    parser.add_argument("--repeats", type=int, default=2)
+    args = parser.parse_args()
+    times = {"sb3": [], "ppo": [], "trgppo": []}
+    with tempfile.TemporaryDirectory() as workdir:
+        for r in range(args.repeats):
+            for name in times:
+                if name == "sb3":
+                    cmd = [sys.executable, "-c", SB3_SCRIPT, str(args.frames)]
+                else:
+                    cmd = ours(name, args.frames, f"{workdir}/{r}")
+                times[name].append(timed(cmd))
+                print(f"round {r + 1} {name:7s} {args.frames / times[name][-1]:7.0f} frames/s",
+                      flush=True)  # fmt: skip
+    fps = {k: args.frames / statistics.median(v) for k, v in times.items()}
+    print(f"\nHalfCheetah-v5, {args.frames} frames, whole runs, median of {args.repeats}:")
+    for k, v in fps.items():
+        print(f"  {k:7s} {v:7.0f} frames/s")
+    print(f"TRGPPO / SB3 PPO: {fps['trgppo'] / fps['sb3']:.2f}x")
+    print(f"our PPO / SB3 PPO: {fps['ppo'] / fps['sb3']:.2f}x")
+    print(f"TRGPPO cost over our PPO: {fps['ppo'] / fps['trgppo'] - 1:+.1%}")
+
+
+if __name__ == "__main__":
+    main()
