@@ -55,10 +55,69 @@ def train_main() -> None:
     hydra.main(config_path=CONFIG_DIR, config_name="config", version_base=None)(train)()
 
 
+def run_bandits(cfg) -> dict:
+    """Every algorithm on both bandits, Example 1 and the sensitivity grid -> summary.json."""
+    from hydra.core.hydra_config import HydraConfig
+
+    from torchrl_trgppo import bandit
+
+    out_dir = Path(HydraConfig.get().runtime.output_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    for name in ("seeds", "iterations", "batch", "epochs"):
+        if int(cfg[name]) <= 0:
+            print(
+                f"configuration error: {name} must be positive, got {cfg[name]}.", file=sys.stderr
+            )
+            raise SystemExit(2)
+    common = {
+        "seeds": int(cfg.seeds),
+        "iterations": int(cfg.iterations),
+        "batch": int(cfg.batch),
+        "epochs": int(cfg.epochs),
+        "lr": float(cfg.lr),
+        "baseline": bool(cfg.baseline),
+    }
+    summary = {"settings": {**common, "delta": cfg.delta, "clip_epsilon": 0.2}}
+    for problem, run in (("discrete", bandit.run_discrete), ("continuous", bandit.run_continuous)):
+        results, curves = {}, {}
+        for algo in bandit.ALGORITHMS:
+            out = run(algo, delta=cfg.delta, **common)
+            results[algo] = bandit.summarize_run(out)
+            curves[algo] = out["expected_reward"]
+            print(f"{problem:10s} {algo:8s} trap rate {out['trap_rate']:.2f}", flush=True)
+        for d in cfg.fixed_deltas:
+            out = run("trgppo", delta=float(d), **common)
+            results[f"trgppo_delta{d}"] = bandit.summarize_run(out)
+            print(f"{problem:10s} trgppo delta={d} trap rate {out['trap_rate']:.2f}", flush=True)
+        summary[problem] = results
+        bandit.plot_curves(curves, out_dir / f"{problem}_bandit.png",
+                           f"{problem} bandit, {cfg.seeds} seeds (mean, 25-75%)")  # fmt: skip
+    summary["example1"] = {
+        algo: bandit.example1_delta(int(cfg.example1_steps), algo) for algo in ("ppo", "trgppo")
+    }
+    grid = cfg.grid
+    summary["grid"] = {}
+    for problem in ("discrete", "continuous"):
+        rows = []
+        for b in grid.baseline:
+            for row in bandit.sensitivity_grid(
+                problem,
+                list(grid.lrs),
+                list(grid.epochs),
+                int(grid.seeds),
+                int(cfg.iterations),
+                batch=int(cfg.batch),
+                baseline=bool(b),
+            ):
+                rows.append({**row, "baseline": bool(b)})
+        summary["grid"][problem] = rows
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    print(f"wrote {out_dir / 'summary.json'}")
+    return summary
+
+
 def bandit_main() -> None:
     import hydra
-
-    from torchrl_trgppo.bandit_app import run_bandits
 
     hydra.main(config_path=CONFIG_DIR, config_name="bandit", version_base=None)(run_bandits)()
 

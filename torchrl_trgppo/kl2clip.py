@@ -235,6 +235,7 @@ def discrete_delta_from_epsilon(
     log_prob: torch.Tensor,
     advantage: torch.Tensor,
     clip_epsilon: float,
+    dim: int | None = None,
 ) -> torch.Tensor:
     """The paper's per-batch choice of delta for discrete actions (Section 5.2).
 
@@ -253,9 +254,12 @@ def discrete_delta_from_epsilon(
         log_prob: :math:`\\log\\pi_{old}(a_t|s_t)` of the batch, any shape.
         advantage: :math:`\\hat A_t`, same number of elements as ``log_prob``.
         clip_epsilon: PPO's :math:`\\epsilon` in (0, 1).
+        dim: reduce over this dimension only (one batch per remaining index, e.g. one
+            per independent run), keeping it with size 1. Default: the whole tensor.
 
     Returns:
-        A 0-d tensor in ``log_prob``'s dtype.
+        A 0-d tensor (or, with ``dim``, ``log_prob``'s shape with ``dim`` of size 1) in
+        ``log_prob``'s dtype.
 
     Example:
         >>> import torch
@@ -271,14 +275,20 @@ def discrete_delta_from_epsilon(
             f"{log_prob.numel()}."
         )
     dtype = _compute_dtype(log_prob.dtype, log_prob.device)
-    lp = log_prob.reshape(-1).to(dtype).clamp(max=0.0)
-    adv = advantage.reshape(-1).to(device=lp.device)
+    if dim is None:
+        lp = log_prob.reshape(-1).to(dtype).clamp(max=0.0)
+        adv = advantage.reshape(-1).to(device=lp.device)
+        reduce = {"dim": 0}
+    else:
+        lp = log_prob.to(dtype).clamp(max=0.0)
+        adv = advantage.reshape(log_prob.shape).to(device=lp.device)
+        reduce = {"dim": dim, "keepdim": True}
     log_up = math.log1p(clip_epsilon)
     log_down = math.log1p(-clip_epsilon)
     ninf = torch.full_like(lp, -math.inf)
     usable_up = (adv > 0) & (lp + log_up < 0)
-    lp_plus = torch.where(usable_up, lp, ninf).max()
-    lp_minus = torch.where(adv < 0, lp, ninf).max()
+    lp_plus = torch.where(usable_up, lp, ninf).amax(**reduce)
+    lp_minus = torch.where(adv < 0, lp, ninf).amax(**reduce)
     kl_up = torch.where(
         torch.isfinite(lp_plus),
         bernoulli_kl(lp_plus.clamp_min(-1e30), lp_plus.clamp_min(-1e30) + log_up),

@@ -1,0 +1,341 @@
+"""The paper's didactic bandits: PPO's exploration trap and TRGPPO's way out (Section 6.1).
+
+Two problems, batched over seeds (every seed is an independent row of the parameters):
+
+* **discrete**: three arms with rewards ``(1, 0.5, -50)`` (optimal, sub-optimal, worst),
+  a Gibbs policy ``pi(a) ~ exp(theta_a)`` with ``theta ~ N(0, 1)``;
+* **continuous**: reward 0.5 on (1, 2), 1 on (2.5, 5), 0 elsewhere; a Gaussian policy
+  ``N(mu, sigma)`` with ``mu ~ N(0, 1)`` and ``sigma = 1`` at the start.
+
+Three algorithms share one iteration: sample ``batch`` actions from the current policy,
+take ``advantage = reward - mean(reward)`` (a batch baseline), then ``epochs`` Adam steps
+of ``lr`` on the surrogate
+
+* ``pg``: vanilla policy gradient, the unclipped ratio ``r * A``;
+* ``ppo``: ``min(r A, clip(r, 1-eps, 1+eps) A)`` with eps = 0.2;
+* ``trgppo``: the same with each sample's own range from
+  :func:`~torchrl_trgppo.discrete_log_bounds` / :func:`~torchrl_trgppo.gaussian_log_bounds`,
+  truncated with eps.
+
+The paper does not say how each iteration optimises the surrogate, and the outcome
+depends on it; :func:`sensitivity_grid` measures that dependence. :func:`example1_delta`
+computes the exploration measure of the paper's Algorithm 1 / Example 1 exactly.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import torch
+
+from torchrl_trgppo.kl2clip import (
+    bernoulli_kl,
+    discrete_delta_from_epsilon,
+    discrete_log_bounds,
+    gaussian_delta_from_epsilon,
+    gaussian_log_bounds,
+    truncate_log_bounds,
+)
+
+__all__ = [
+    "ALGORITHMS",
+    "DISCRETE_REWARDS",
+    "continuous_expected_reward",
+    "continuous_reward",
+    "example1_delta",
+    "plot_curves",
+    "run_continuous",
+    "run_discrete",
+    "sensitivity_grid",
+    "summarize_run",
+    "wilson_interval",
+]
+
+ALGORITHMS = ("pg", "ppo", "trgppo")
+DISCRETE_REWARDS = (1.0, 0.5, -50.0)
+_EPS = 0.2
+
+
+def continuous_reward(a: torch.Tensor) -> torch.Tensor:
+    """0.5 on (1, 2), 1 on (2.5, 5), 0 elsewhere."""
+    return 0.5 * ((a > 1) & (a < 2)).to(a.dtype) + ((a > 2.5) & (a < 5)).to(a.dtype)
+
+
+def continuous_expected_reward(mu: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+    """E[reward] under N(mu, sigma), in closed form."""
+    cdf = torch.distributions.Normal(mu, sigma).cdf
+    return 0.5 * (cdf(torch.full_like(mu, 2.0)) - cdf(torch.full_like(mu, 1.0))) + (
+        cdf(torch.full_like(mu, 5.0)) - cdf(torch.full_like(mu, 2.5))
+    )
+
+
+def _surrogate(log_ratio, adv, algo, log_low=None, log_high=None):
+    """Per-sample objective to maximise (PPO's Eq. 1 with constant or per-sample range)."""
+    ratio = log_ratio.exp()
+    if algo == "pg":
+        return ratio * adv
+    clipped = torch.minimum(torch.maximum(log_ratio, log_low), log_high).exp()
+    return torch.minimum(ratio * adv, clipped * adv)
+
+
+def _const_bounds(like):
+    return (
+        torch.full_like(like, math.log1p(-_EPS)),
+        torch.full_like(like, math.log1p(_EPS)),
+    )
+
+
+def run_discrete(
+    algo: str,
+    seeds: int = 100,
+    iterations: int = 1000,
+    batch: int = 8,
+    epochs: int = 10,
+    lr: float = 0.01,
+    delta: float | str = "auto",
+    seed: int = 0,
+    baseline: bool = True,
+) -> dict:
+    """Train on the three-armed bandit for every seed at once.
+
+    Returns:
+        ``{"trap_rate", "seeds", "expected_reward": [iterations + 1, seeds],
+        "final_probs": [seeds, 3]}``; a seed is trapped when its most probable arm at the
+        end is not the optimal one.
+    """
+    _check_algo(algo)
+    g = torch.Generator().manual_seed(seed)
+    rewards = torch.tensor(DISCRETE_REWARDS, dtype=torch.float64)
+    theta = torch.randn(seeds, 3, generator=g, dtype=torch.float64).requires_grad_()
+    opt = torch.optim.Adam([theta], lr=lr)
+    curve = [torch.softmax(theta.detach(), -1) @ rewards]
+    for _ in range(iterations):
+        with torch.no_grad():
+            old_logp = torch.log_softmax(theta, -1)
+            actions = torch.multinomial(old_logp.exp(), batch, replacement=True, generator=g)
+            r = rewards[actions]
+            adv = r - r.mean(-1, keepdim=True) if baseline else r
+            old_lp_a = old_logp.gather(-1, actions)
+            log_low = log_high = None
+            if algo == "ppo":
+                log_low, log_high = _const_bounds(old_lp_a)
+            elif algo == "trgppo":
+                d = delta
+                if d == "auto":  # the paper's per-batch rule, one batch per seed
+                    d = discrete_delta_from_epsilon(old_lp_a, adv, _EPS, dim=-1)
+                log_low, log_high = truncate_log_bounds(
+                    *discrete_log_bounds(old_lp_a, d, validate=False), _EPS
+                )
+        for _ in range(epochs):
+            lp_a = torch.log_softmax(theta, -1).gather(-1, actions)
+            obj = _surrogate(lp_a - old_lp_a, adv, algo, log_low, log_high).mean(-1)
+            opt.zero_grad()
+            (-obj.sum()).backward()
+            opt.step()
+        curve.append(torch.softmax(theta.detach(), -1) @ rewards)
+    probs = torch.softmax(theta.detach(), -1)
+    trapped = probs.argmax(-1) != 0
+    return {
+        "trap_rate": trapped.double().mean().item(),
+        "seeds": seeds,
+        "expected_reward": torch.stack(curve),
+        "final_probs": probs,
+    }
+
+
+def run_continuous(
+    algo: str,
+    seeds: int = 100,
+    iterations: int = 1000,
+    batch: int = 8,
+    epochs: int = 10,
+    lr: float = 0.01,
+    delta: float | str = "auto",
+    seed: int = 0,
+    baseline: bool = True,
+) -> dict:
+    """Train on the continuous bandit for every seed at once.
+
+    Returns:
+        ``{"trap_rate", "seeds", "expected_reward": [iterations + 1, seeds],
+        "final_mu", "final_sigma"}``; a seed is trapped when its final mean lies outside
+        (2.5, 5), the optimal interval.
+    """
+    _check_algo(algo)
+    g = torch.Generator().manual_seed(seed + 1)
+    mu = torch.randn(seeds, 1, generator=g, dtype=torch.float64).requires_grad_()
+    log_sigma = torch.zeros(seeds, 1, dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.Adam([mu, log_sigma], lr=lr)
+    d = gaussian_delta_from_epsilon(_EPS, 1) if delta == "auto" else delta
+    curve = [continuous_expected_reward(mu.detach(), log_sigma.detach().exp())[:, 0]]
+    for _ in range(iterations):
+        with torch.no_grad():
+            sigma = log_sigma.exp()
+            noise = torch.randn(seeds, batch, generator=g, dtype=torch.float64)
+            actions = mu + sigma * noise
+            r = continuous_reward(actions)
+            adv = r - r.mean(-1, keepdim=True) if baseline else r
+            old_dist = torch.distributions.Normal(mu, sigma)
+            old_lp = old_dist.log_prob(actions)
+            log_low = log_high = None
+            if algo == "ppo":
+                log_low, log_high = _const_bounds(old_lp)
+            elif algo == "trgppo":
+                z = noise[..., None]  # (a - mu) / sigma, one action dimension
+                log_low, log_high = truncate_log_bounds(
+                    *gaussian_log_bounds(z, d, validate=False), _EPS
+                )
+        for _ in range(epochs):
+            lp = torch.distributions.Normal(mu, log_sigma.exp()).log_prob(actions)
+            obj = _surrogate(lp - old_lp, adv, algo, log_low, log_high).mean(-1)
+            opt.zero_grad()
+            (-obj.sum()).backward()
+            opt.step()
+        curve.append(continuous_expected_reward(mu.detach(), log_sigma.detach().exp())[:, 0])
+    final_mu = mu.detach()[:, 0]
+    trapped = (final_mu <= 2.5) | (final_mu >= 5.0)
+    return {
+        "trap_rate": trapped.double().mean().item(),
+        "seeds": seeds,
+        "expected_reward": torch.stack(curve),
+        "final_mu": final_mu,
+        "final_sigma": log_sigma.detach().exp()[:, 0],
+    }
+
+
+def sensitivity_grid(problem: str, lrs, epochs_list, seeds: int, iterations: int,
+                     batch: int = 8, algos=("ppo", "trgppo"), seed: int = 0,
+                     baseline: bool = True) -> list[dict]:  # fmt: skip
+    """Trap rates over a grid of step sizes x epochs, one row per (lr, epochs, algo)."""
+    run = run_discrete if problem == "discrete" else run_continuous
+    rows = []
+    for lr, epochs in itertools.product(lrs, epochs_list):
+        for algo in algos:
+            out = run(algo, seeds=seeds, iterations=iterations, batch=batch, epochs=epochs,
+                      lr=lr, seed=seed, baseline=baseline)  # fmt: skip
+            rows.append({"lr": lr, "epochs": epochs, "algo": algo, "trap_rate": out["trap_rate"]})
+    return rows
+
+
+def _check_algo(algo: str) -> None:
+    if algo not in ALGORITHMS:
+        raise ValueError(f"algo must be one of {ALGORITHMS}, got {algo!r}.")
+
+
+# ------------------------------------------------------------------------------ Example 1
+
+
+def _algorithm1_step(pi: torch.Tensor, a: int, rewards, algo: str, eps: float = _EPS):
+    """One step of the paper's Algorithm 1 (its Eq. for pi_new) after sampling arm ``a``.
+
+    PPO uses ``(1-eps, 1+eps)``; TRGPPO the truncated bounds of
+    :func:`~torchrl_trgppo.discrete_log_bounds` with the largest delta the paper's
+    exploration theorem allows, ``delta = g(max_{a in A_subopt} pi(a), 1+eps)``, so that its
+    range on the sub-optimal arm is PPO's and wider on the rarer ones (where
+    ``pi(a_subopt) (1+eps) >= 1`` no policy reaches ``1+eps`` there and the range is PPO's).
+
+    Normalisation (the paper leaves it open): the update moves mass between arms and
+    keeps the sum at 1; a probability pushed below 0 is set to 0 and the vector
+    renormalised.
+    """
+    n = len(pi)
+    p = pi[a]
+    if algo == "ppo":
+        low, high = 1 - eps, 1 + eps
+    else:
+        p_sub = pi[1]
+        if p_sub * (1 + eps) < 1:
+            delta = bernoulli_kl(p_sub.log(), (p_sub * (1 + eps)).log())
+        else:  # 1+eps is out of reach on that arm: PPO's range (as the per-batch rule does)
+            delta = torch.tensor(1e-12, dtype=pi.dtype)
+        log_low, log_high = truncate_log_bounds(
+            *discrete_log_bounds(p.log().reshape(1), delta.reshape(1)), eps
+        )
+        low, high = log_low.exp()[0], log_high.exp()[0]
+    new = pi.clone()
+    if rewards[a] > 0:
+        gain = p * high - p
+        new = new - gain / (n - 1)
+        new[a] = p * high
+    elif rewards[a] < 0:
+        loss = p * (1 - low)
+        new = new + loss / (n - 1)
+        new[a] = p * low
+    new = new.clamp_min(0)
+    return new / new.sum()
+
+
+def example1_delta(steps: int = 6, algo: str = "ppo", pi0=(0.2, 0.6, 0.2)) -> list[float]:
+    """``Delta_t = 1 - E[pi_t(a_opt)]`` of the paper's Example 1, exactly, ``t = 0..steps``.
+
+    Enumerates every sequence of sampled arms (3^t of them) with its probability.
+
+    Example:
+        >>> [round(x, 3) for x in example1_delta(1, "ppo")]
+        [0.8, 0.824]
+    """
+    if algo not in ("ppo", "trgppo"):
+        raise ValueError(f"algo must be 'ppo' or 'trgppo', got {algo!r}.")
+    rewards = DISCRETE_REWARDS
+    frontier = [(1.0, torch.tensor(pi0, dtype=torch.float64))]
+    out = [1.0 - float(frontier[0][1][0])]
+    for _ in range(steps):
+        nxt = []
+        for w, pi in frontier:
+            for a in range(3):
+                if pi[a] > 0:
+                    nxt.append((w * float(pi[a]), _algorithm1_step(pi, a, rewards, algo)))
+        frontier = nxt
+        out.append(1.0 - sum(w * float(pi[0]) for w, pi in frontier))
+    return out
+
+
+# ------------------------------------------------------------------------------ reporting
+
+
+def wilson_interval(successes: float, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a proportion (the spread of a trap rate over seeds)."""
+    if n == 0:
+        return math.nan, math.nan
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def summarize_run(out: dict) -> dict:
+    """JSON-ready numbers of one :func:`run_discrete` / :func:`run_continuous` result."""
+    n = out["seeds"]
+    final = out["expected_reward"][-1]
+    lo, hi = wilson_interval(out["trap_rate"] * n, n)
+    return {
+        "trap_rate": out["trap_rate"],
+        "trap_rate_ci95": [lo, hi],
+        "seeds": n,
+        "final_expected_reward_mean": final.mean().item(),
+        "final_expected_reward_std": final.std().item(),
+    }
+
+
+def plot_curves(curves: dict, out_png, title: str) -> None:
+    """Expected reward during training: mean over seeds, shaded 25-75% quantiles."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
+    for name, curve in curves.items():
+        x = torch.arange(curve.shape[0])
+        q = torch.quantile(curve, torch.tensor([0.25, 0.75], dtype=curve.dtype), dim=1)
+        ax.plot(x, curve.mean(1), label=name, lw=1.4)
+        ax.fill_between(x, q[0], q[1], alpha=0.2)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("expected reward")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out_png)
+    plt.close(fig)
