@@ -17,7 +17,9 @@ Definitions (the paper leaves both open):
 
 from __future__ import annotations
 
+import argparse
 import csv
+import json
 import math
 from pathlib import Path
 
@@ -146,3 +148,180 @@ def plot_learning_curve(metrics_csv, out_png, title: str = "", threshold=None) -
     fig.tight_layout()
     fig.savefig(out_png)
     plt.close(fig)
+
+
+# ------------------------------------------------------------------------------ harness
+
+# the paper's Table 1 (TRGPPO / PPO, 1M frames; Humanoid 20M): timesteps to threshold
+# (x1000) and average return over the last 40% of training
+PAPER_TABLE = {
+    "humanoid": {"trgppo": (4653, 7074.9), "ppo": (7241, 6620.9)},
+    "reacher": {"trgppo": (201, -7.9), "ppo": (178, -6.7)},
+    "swimmer": {"trgppo": (353, 101.9), "ppo": (564, 100.1)},
+    "halfcheetah": {"trgppo": (117, 4986.1), "ppo": (148, 4600.2)},
+    "hopper": {"trgppo": (168, 3200.5), "ppo": (267, 2848.9)},
+    "walker2d": {"trgppo": (269, 3886.8), "ppo": (454, 3276.2)},
+}
+
+
+def _run_identity(run_dir: Path) -> dict | None:
+    summary = run_dir / "summary.json"
+    if (run_dir / ".hydra").is_dir() and not summary.is_file():
+        return None  # a run still in progress
+    if summary.is_file():
+        s = json.loads(summary.read_text())
+        if not s.get("complete", True):
+            return None
+        return {"env": s["env"], "algo": s["algo"], "seed": int(s["seed"]),
+                "total_frames": s.get("total_frames")}  # fmt: skip
+    # a committed results tree: <env>/<algo>/seed<k>/metrics.csv
+    try:
+        seed = int(run_dir.name.removeprefix("seed"))
+    except ValueError:
+        return None
+    return {"env": run_dir.parent.parent.name, "algo": run_dir.parent.name, "seed": seed,
+            "total_frames": None}  # fmt: skip
+
+
+def find_runs(root: str | Path) -> list[dict]:
+    """Every run below ``root``: its identity, metrics and summary fields."""
+    runs = []
+    for metrics_csv in sorted(Path(root).rglob("metrics.csv")):
+        ident = _run_identity(metrics_csv.parent)
+        if ident is None:
+            continue
+        threshold = THRESHOLDS.get(ident["env"])
+        metrics = read_metrics(metrics_csv)
+        if not metrics:
+            continue
+        summary = summarize_metrics(metrics_csv, ident["total_frames"], threshold)
+        runs.append({**ident, **summary, "path": metrics_csv, "metrics": metrics})
+    return runs
+
+
+def _fmt(values, scale=1.0, digits=1):
+    vals = [v / scale for v in values if v is not None and np.isfinite(v)]
+    if not vals:
+        return "n/a"
+    return f"{np.mean(vals):.{digits}f} ± {np.std(vals):.{digits}f}"
+
+
+def write_table(runs: list[dict], out: Path) -> str:
+    """The paper's Table 1 in its own format, with IQMs and our seed counts."""
+    envs = sorted({r["env"] for r in runs})
+    algos = sorted({r["algo"] for r in runs})
+    lines = [
+        "| task | algo | seeds | timesteps to threshold (x1000) | runs reaching it "
+        "| avg return, last 40% | IQM [95% CI] | paper (timesteps / return) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for env in envs:
+        for algo in algos:
+            rs = [r for r in runs if r["env"] == env and r["algo"] == algo]
+            if not rs:
+                continue
+            tt = [r["timesteps_to_threshold"] for r in rs]
+            reached = [t for t in tt if t is not None]
+            ret = [r["avg_return_last40"] for r in rs]
+            iqm, lo, hi = iqm_with_ci(ret)
+            paper = PAPER_TABLE.get(env, {}).get(algo)
+            paper_s = f"{paper[0]} / {paper[1]}" if paper else ""
+            lines.append(
+                f"| {env} | {algo} | {len(rs)} | {_fmt(reached, 1000, 0)} | "
+                f"{len(reached)}/{len(rs)} | {_fmt(ret)} | {iqm:.1f} [{lo:.1f}, {hi:.1f}] | "
+                f"{paper_s} |"
+            )
+    text = "\n".join(lines) + "\n"
+    (out / "table.md").write_text(text)
+    return text
+
+
+def write_summary_csv(runs: list[dict], out: Path) -> None:
+    fields = ["env", "algo", "seed", "frames", "avg_return_last40", "timesteps_to_threshold",
+              "final_return_mean100", "max_kl_mean", "wall_time_s", "fps"]  # fmt: skip
+    with (out / "summary.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
+        w.writeheader()
+        for r in sorted(runs, key=lambda r: (r["env"], r["algo"], r["seed"])):
+            w.writerow({k: r.get(k) for k in fields})
+
+
+def plot_figures(runs: list[dict], out: Path) -> list[Path]:
+    """The paper's figures: return, entropy, upper clipping range and max KL per update."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = [
+        ("return_mean100", "episode return (mean of 100)", "returns.png"),
+        ("entropy", "policy entropy", "entropy.png"),
+        ("clip_upper_mean", "upper clipping range, batch mean", "clip_upper_mean.png"),
+        ("clip_upper_max", "upper clipping range, batch max", "clip_upper_max.png"),
+        ("kl_max", "max KL(pi_old || pi) over states", "kl_max.png"),
+    ]
+    envs = sorted({r["env"] for r in runs})
+    written = []
+    for key, label, name in panels:
+        fig, axes = plt.subplots(1, len(envs), figsize=(4 * len(envs), 3.2), dpi=110, squeeze=False)
+        for ax, env in zip(axes[0], envs):
+            for algo in sorted({r["algo"] for r in runs if r["env"] == env}):
+                rs = [r for r in runs if r["env"] == env and r["algo"] == algo]
+                n = min(len(r["metrics"]["frames"]) for r in rs)
+                x = rs[0]["metrics"]["frames"][:n]
+                y = np.stack([r["metrics"][key][:n] for r in rs])
+                mean, std = np.nanmean(y, 0), np.nanstd(y, 0)
+                ax.plot(x, mean, lw=1.3, label=f"{algo} ({len(rs)})")
+                ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+            if key == "kl_max":
+                ax.set_yscale("log")
+            ax.set_title(env, fontsize=9)
+            ax.set_xlabel("frames")
+        axes[0][0].set_ylabel(label)
+        axes[0][-1].legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / name)
+        plt.close(fig)
+        written.append(out / name)
+    return written
+
+
+def report(runs_dir, out_dir, copy_metrics: bool = False) -> list[dict]:
+    """Summary CSV, table and figures for every run below ``runs_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = find_runs(runs_dir)
+    if not runs:
+        raise SystemExit(f"no runs (metrics.csv) found below {runs_dir}")
+    if copy_metrics:
+        for r in runs:
+            dest = out / r["env"] / r["algo"] / f"seed{r['seed']}" / "metrics.csv"
+            if dest.resolve() != Path(r["path"]).resolve():
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                dest.write_bytes(Path(r["path"]).read_bytes())
+    write_summary_csv(runs, out)
+    write_table(runs, out)
+    plot_figures(runs, out)
+    return runs
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(
+        prog="python -m torchrl_trgppo.report",
+        description="Table 1, summary.csv and the paper's figures from training runs.",
+    )
+    parser.add_argument("runs_dir", help="folder searched for metrics.csv files")
+    parser.add_argument("out_dir", help="where summary.csv, table.md and the PNGs go")
+    parser.add_argument(
+        "--copy-metrics",
+        action="store_true",
+        help="also copy each run's metrics.csv to OUT_DIR/<env>/<algo>/seed<k>/",
+    )
+    args = parser.parse_args(argv)
+    runs = report(args.runs_dir, args.out_dir, args.copy_metrics)
+    print((Path(args.out_dir) / "table.md").read_text())
+    print(f"{len(runs)} runs")
+
+
+if __name__ == "__main__":
+    main()
