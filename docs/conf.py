@@ -32,3 +32,10 @@ html_theme = "furo"
 html_title = "torchrl-trgppo"
 exclude_patterns = ["_build"]
 suppress_warnings = ["autodoc.import_object"]
+
+# the overview figure is drawn from the package's own functions at every build
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "_scripts"))
+import clip_ranges  # noqa: E402
+
+clip_ranges.main(os.path.join(os.path.dirname(__file__), "_static", "clip_ranges.png"))
+html_static_path = ["_static"]

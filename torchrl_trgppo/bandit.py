@@ -100,9 +100,9 @@ def run_discrete(
     """Train on the three-armed bandit for every seed at once.
 
     Returns:
-        ``{"trap_rate", "seeds", "expected_reward": [iterations + 1, seeds],
-        "final_probs": [seeds, 3]}``; a seed is trapped when its most probable arm at the
-        end is not the optimal one.
+        A dict with ``trap_rate``, ``seeds``, ``expected_reward`` (shape
+        ``[iterations + 1, seeds]``) and ``final_probs`` (``[seeds, 3]``); a seed is
+        trapped when its most probable arm at the end is not the optimal one.
     """
     _check_algo(algo)
     g = torch.Generator().manual_seed(seed)
@@ -158,9 +158,9 @@ def run_continuous(
     """Train on the continuous bandit for every seed at once.
 
     Returns:
-        ``{"trap_rate", "seeds", "expected_reward": [iterations + 1, seeds],
-        "final_mu", "final_sigma"}``; a seed is trapped when its final mean lies outside
-        (2.5, 5), the optimal interval.
+        A dict with ``trap_rate``, ``seeds``, ``expected_reward`` (shape
+        ``[iterations + 1, seeds]``), ``final_mu`` and ``final_sigma``; a seed is trapped
+        when its final mean lies outside (2.5, 5), the optimal interval.
     """
     _check_algo(algo)
     g = torch.Generator().manual_seed(seed + 1)
