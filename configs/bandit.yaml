@@ -12,9 +12,9 @@ delta: auto        # discrete: the paper's per-batch rule; continuous: mode-matc
 fixed_deltas: [0.01, 0.1]
 example1_steps: 6
 grid:
-  seeds: 50
-  lrs: [0.01, 0.03, 0.1]
-  epochs: [1, 3, 10]
+  seeds: 30
+  lrs: [0.01, 0.1]
+  epochs: [1, 10]
   baseline: [false, true]
 
 hydra:
