@@ -50,6 +50,7 @@ __all__ = [
     "sensitivity_grid",
     "summarize_run",
     "wilson_interval",
+    "write_readme",
 ]
 
 ALGORITHMS = ("pg", "ppo", "trgppo")
@@ -339,3 +340,70 @@ def plot_curves(curves: dict, out_png, title: str) -> None:
     fig.tight_layout()
     fig.savefig(out_png)
     plt.close(fig)
+
+
+def write_readme(summary: dict, path, command: str) -> str:
+    """``results/bandit/README.md``: the trap rates, Example 1 and the grid as tables."""
+    s = summary["settings"]
+    lines = [
+        "# The paper's bandits, measured",
+        "",
+        f"Command: `{command}`",
+        "",
+        f"Setting: {s['seeds']} seeds, {s['iterations']} iterations, {s['batch']} actions per "
+        f"iteration, {s['epochs']} Adam steps of {s['lr']} per iteration, "
+        f"{'reward minus batch mean' if s['baseline'] else 'raw reward'} as advantage, "
+        f"eps = 0.2, delta = {s['delta']} (discrete: the paper's per-batch rule; continuous: "
+        "the mode-matched rule, 0.0431).",
+        "",
+        "| bandit | algorithm | trap rate | 95% interval | final expected reward (mean ± std) |",
+        "|---|---|---|---|---|",
+    ]
+    for problem in ("discrete", "continuous"):
+        for algo, r in summary[problem].items():
+            lo, hi = r["trap_rate_ci95"]
+            lines.append(
+                f"| {problem} | {algo} | {r['trap_rate']:.2f} | [{lo:.2f}, {hi:.2f}] | "
+                f"{r['final_expected_reward_mean']:.3f} ± {r['final_expected_reward_std']:.3f} |"
+            )
+    lines += [
+        "",
+        "The paper reports PPO trapped on 30% (discrete) and 20% (continuous) of 10 trials and",
+        "TRGPPO on almost none.",
+        "",
+        "## Example 1, exactly",
+        "",
+        "`Delta_t = 1 - E[pi_t(a_opt)]` of Algorithm 1 from `pi_0 = (0.2, 0.6, 0.2)`, every",
+        "sequence of sampled arms enumerated. Normalisation: a probability pushed below 0 is",
+        "set to 0 and the vector renormalised. TRGPPO uses the largest delta the paper's",
+        "exploration theorem allows, `g(pi_t(a_subopt), 1 + eps)`.",
+        "",
+        "| t | " + " | ".join(str(t) for t in range(len(summary["example1"]["ppo"]))) + " |",
+        "|---|" + "---|" * len(summary["example1"]["ppo"]),
+    ]
+    for algo in ("ppo", "trgppo"):
+        vals = " | ".join(f"{v:.4f}" for v in summary["example1"][algo])
+        lines.append(f"| {algo} | {vals} |")
+    lines += [
+        "",
+        "The paper: PPO `Delta_0 = 0.8`, `Delta_1 = 0.824`, ..., `Delta_6 ~ 0.999`.",
+        "",
+        "## Sensitivity: step size x epochs x baseline",
+        "",
+        "| bandit | baseline | lr | epochs | PPO trap rate | TRGPPO trap rate |",
+        "|---|---|---|---|---|---|",
+    ]
+    for problem, rows in summary["grid"].items():
+        cells = {}
+        for row in rows:
+            key = (row["baseline"], row["lr"], row["epochs"])
+            cells.setdefault(key, {})[row["algo"]] = row["trap_rate"]
+        for (b, lr, ep), v in cells.items():
+            lines.append(
+                f"| {problem} | {b} | {lr} | {ep} | {v.get('ppo', math.nan):.2f} | "
+                f"{v.get('trgppo', math.nan):.2f} |"
+            )
+    text = "\n".join(lines) + "\n"
+    with open(path, "w") as f:
+        f.write(text)
+    return text

@@ -112,6 +112,8 @@ def run_bandits(cfg) -> dict:
                 rows.append({**row, "baseline": bool(b)})
         summary["grid"][problem] = rows
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    overrides = " ".join(HydraConfig.get().overrides.task)
+    bandit.write_readme(summary, out_dir / "README.md", f"python examples/bandit.py {overrides}")
     print(f"wrote {out_dir / 'summary.json'}")
     return summary
 

@@ -13,7 +13,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
-from torchrl_trgppo import (  # noqa: E402
+from torchrl_trgppo import (
     discrete_log_bounds,
     gaussian_delta_from_epsilon,
     gaussian_log_bounds,

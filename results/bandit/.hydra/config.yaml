@@ -10,14 +10,12 @@ fixed_deltas:
 - 0.1
 example1_steps: 6
 grid:
-  seeds: 50
+  seeds: 30
   lrs:
   - 0.01
-  - 0.03
   - 0.1
   epochs:
   - 1
-  - 3
   - 10
   baseline:
   - false

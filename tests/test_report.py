@@ -1,0 +1,64 @@
+"""The reproduction report on real (tiny) runs, and its statistics."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+from hydra import compose, initialize_config_dir
+
+from torchrl_trgppo import report
+from torchrl_trgppo.cli import CONFIG_DIR
+from torchrl_trgppo.trainer import Trainer
+
+
+def test_avg_return_last40_and_threshold():
+    m = {
+        "frames": np.array([100.0, 200.0, 300.0]),
+        "episodes": np.array([2.0, 2.0, 1.0]),
+        "episode_return": np.array([0.0, 10.0, 20.0]),
+        "return_mean100": np.array([0.0, 5.0, 8.0]),
+    }
+    # 5 episodes: the last 40% are the last 2 (20 and one of the 10s)
+    assert report.avg_return_last(m, 0.4) == pytest.approx(15.0)
+    assert report.timesteps_to_threshold(m, 5.0) == 200
+    assert report.timesteps_to_threshold(m, 9.0) is None
+
+
+def test_iqm_matches_the_definition():
+    x = np.arange(8.0)
+    iqm, lo, hi = report.iqm_with_ci(x)
+    assert iqm == pytest.approx(np.mean(x[2:6]))
+    assert lo <= iqm <= hi
+
+
+def test_report_on_real_runs(tmp_path):
+    for algo in ("ppo", "trgppo"):
+        for seed in (0, 1):
+            with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+                cfg = compose(
+                    "config",
+                    overrides=["env=hopper", f"algo={algo}", f"seed={seed}", "total_frames=512",
+                               "ppo.frames_per_batch=256", "ppo.epochs=1", "progress=false"],
+                )  # fmt: skip
+            Trainer(cfg, tmp_path / "runs" / f"{algo}{seed}").run(progress=False)
+    out = tmp_path / "out"
+    runs = report.report(tmp_path / "runs", out, copy_metrics=True)
+    assert len(runs) == 4
+    with open(out / "summary.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["algo"] for r in rows} == {"ppo", "trgppo"}
+    assert {"env", "algo", "seed", "frames", "avg_return_last40", "timesteps_to_threshold"} <= set(
+        rows[0]
+    )
+    assert (out / "hopper" / "trgppo" / "seed1" / "metrics.csv").is_file()
+    table = (out / "table.md").read_text()
+    assert "| hopper | trgppo | 2 |" in table and "3200.5" in table
+    for png in ("returns.png", "entropy.png", "clip_upper_mean.png", "kl_max.png"):
+        assert (out / png).stat().st_size > 1000
+    # the copied tree reports the same numbers without the run directories
+    again = report.find_runs(out)
+    assert sorted(r["avg_return_last40"] for r in again) == sorted(
+        r["avg_return_last40"] for r in runs
+    )
