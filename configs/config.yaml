@@ -19,8 +19,12 @@ compile: false          # torch.compile the loss: ~10% faster updates here, afte
 progress: true          # tqdm progress bar
 
 collector:
-  kind: fast            # fast: GymCollector (lean, in-process); torchrl: TorchRL's Collector over GymWrapper
-  num_envs: 1           # environments per batch; the paper and SB3 use 1 on MuJoCo
+  # fast: GymCollector (lean, in-process, checkpointed normalisation);
+  # torchrl: TorchRL's Collector over GymWrapper envs (in-process, checkpointed);
+  # multisync: TorchRL's MultiSyncCollector over num_workers processes (not resumable)
+  kind: fast
+  num_envs: 1           # environments per batch (per worker); the paper and SB3 use 1 on MuJoCo
+  num_workers: 2        # processes for kind=multisync
 
 ppo:
   frames_per_batch: 2048

@@ -88,6 +88,14 @@ def test_a_few_iterations_end_to_end(tmp_path, env, algo):
     assert state["frames"] == 768 and state["iteration"] == 3
 
 
+@pytest.mark.parametrize("kind", ["torchrl", "multisync"])
+def test_torchrl_collectors(tmp_path, kind):
+    cfg = cfg_for("env=cartpole", f"collector.kind={kind}", "total_frames=512", *SMALL)
+    summary = Trainer(cfg, tmp_path).run(progress=False)
+    assert summary["frames"] == 512
+    assert float(rows(tmp_path / "metrics.csv")[-1]["kl_max"]) >= 0
+
+
 def test_atari_runs_a_few_steps(tmp_path):
     cfg = cfg_for(
         "env=breakout", "algo=trgppo", "total_frames=128", "collector.num_envs=2",
@@ -168,6 +176,7 @@ def test_sigkill_and_resume_lose_at_most_one_interval(tmp_path):
         (["algo.delta=-1"], "algo.delta"),
         (["stop_at_frames=0"], "stop_at_frames"),
         (["collector.kind=ray"], "collector.kind"),
+        (["collector.kind=multisync", "resume=true"], "multisync"),
     ],
 )
 def test_bad_configuration_names_the_setting(tmp_path, overrides, setting):

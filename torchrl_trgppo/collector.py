@@ -13,6 +13,7 @@ do (``observation``, the distribution parameters, ``action``, ``action_log_prob`
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Iterator
 
 import gymnasium as gym
@@ -22,7 +23,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictModule, TensorDictModule
 from torchrl.collectors import BaseCollector
 
-__all__ = ["GymCollector"]
+__all__ = ["GymCollector", "TorchRLCollector", "make_torchrl_env"]
 
 
 def _split_actor(actor):
@@ -202,3 +203,85 @@ class GymCollector(BaseCollector):
         # log-probs batch-wise from the stored parameters, with TorchRL's own distribution
         td[self._prob.log_prob_key] = self._prob.get_dist(td).log_prob(td["action"])
         return td
+
+
+def make_torchrl_env(spec, seed: int):
+    """A TorchRL env over :func:`~torchrl_trgppo.envs.make_gym_env`'s gymnasium env.
+
+    The raw running return travels from ``info`` into ``("next", "raw_return")``.
+    """
+    from torchrl.envs import DoubleToFloat, GymWrapper, TransformedEnv
+    from torchrl.envs.gym_like import default_info_dict_reader
+
+    from torchrl_trgppo.envs import make_gym_env
+
+    gym_env = make_gym_env(spec, seed)
+    env = GymWrapper(gym_env, categorical_action_encoding=True)
+    env.set_info_dict_reader(default_info_dict_reader(["raw_return"]))
+    env = TransformedEnv(env, DoubleToFloat())
+    env.set_seed(seed)
+    env.gym_env = gym_env
+    return env
+
+
+class TorchRLCollector:
+    """TorchRL's own collectors over :func:`make_torchrl_env` environments.
+
+    ``workers = 0``: one in-process ``Collector`` (over a ``SerialEnv`` for several envs);
+    the gymnasium envs stay reachable so their normalisation statistics are checkpointed.
+    ``workers > 0``: a ``MultiSyncCollector`` with that many processes, each running
+    ``num_envs`` environments; more environment throughput, but the normalisation
+    statistics live in the workers and are not checkpointed. Slower per step than
+    :class:`GymCollector`, but any TorchRL transform or collector option applies.
+    """
+
+    def __init__(self, spec, num_envs: int, actor, frames_per_batch: int, seed: int,
+                 workers: int = 0):  # fmt: skip
+        self.spec, self.num_envs, self.actor = spec, num_envs, actor
+        self.frames_per_batch, self.workers = frames_per_batch, workers
+        self._seed = seed
+        self.frames = 0
+        self._collector = None
+        self.envs = []
+        if workers == 0:
+            self._local = [make_torchrl_env(spec, seed + 1000 * i) for i in range(num_envs)]
+            self.envs = [e.gym_env for e in self._local]
+
+    def set_seed(self, seed: int) -> None:
+        self._seed = seed
+        if self._collector is not None:
+            self._collector.shutdown()
+        self._collector = None
+
+    def _build(self):
+        from torchrl.collectors import Collector, MultiSyncCollector
+        from torchrl.envs import SerialEnv
+
+        if self.workers == 0:
+            envs = self._local
+            env = envs[0] if len(envs) == 1 else SerialEnv(len(envs), [lambda e=e: e for e in envs])
+            env.set_seed(self._seed)
+            return Collector(
+                env, self.actor, frames_per_batch=self.frames_per_batch, total_frames=-1
+            )
+        fns = [
+            functools.partial(make_torchrl_env, self.spec, self._seed + 1000 * w)
+            for w in range(self.workers)
+        ]
+        return MultiSyncCollector(
+            fns, self.actor, frames_per_batch=self.frames_per_batch, total_frames=-1,
+            cat_results="stack",
+        )  # fmt: skip
+
+    def __iter__(self):
+        if self._collector is None:
+            self._collector = self._build()
+        for batch in self._collector:
+            ret = batch.get(("next", "raw_return")).float()
+            batch.set(("next", "episode_return"), ret.reshape(batch.shape).unsqueeze(-1))
+            self.frames += batch.numel()
+            yield batch
+
+    def shutdown(self):
+        if self._collector is not None:
+            self._collector.shutdown()

@@ -52,14 +52,14 @@ class RawReturn(gym.Wrapper):
     def reset(self, **kwargs):
         self._ret, self._len = 0.0, 0
         obs, info = self.env.reset(**kwargs)
-        info["raw_return"] = 0.0
+        info["raw_return"] = np.float64(0.0)
         return obs, info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._ret += float(reward)
         self._len += 1
-        info["raw_return"] = self._ret
+        info["raw_return"] = np.float64(self._ret)
         info["raw_length"] = self._len
         return obs, reward, terminated, truncated, info
 

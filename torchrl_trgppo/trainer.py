@@ -27,7 +27,7 @@ from torchrl.objectives import ClipPPOLoss, KLPENPPOLoss
 from torchrl.objectives.value import GAE
 
 from torchrl_trgppo.checkpoint import load_checkpoint, save_checkpoint
-from torchrl_trgppo.collector import GymCollector
+from torchrl_trgppo.collector import GymCollector, TorchRLCollector
 from torchrl_trgppo.envs import EnvSpec, load_normalization_state, make_gym_env, normalization_state
 from torchrl_trgppo.loss import TRGClipPPOLoss, policy_kl
 from torchrl_trgppo.models import build_actor_critic
@@ -62,7 +62,7 @@ METRIC_FIELDS = [
     "update_s",
 ]
 ALGO_LOSSES = ("trgppo", "ppo", "kl_penalty")
-COLLECTORS = ("fast", "torchrl")
+COLLECTORS = ("fast", "torchrl", "multisync")
 
 
 class ConfigError(ValueError):
@@ -114,6 +114,12 @@ def validate_config(cfg, run_dir: Path) -> None:
     if cfg.collector.kind not in COLLECTORS:
         raise ConfigError(
             f"collector.kind must be one of {COLLECTORS}, got {cfg.collector.kind!r}."
+        )
+    if cfg.collector.kind == "multisync" and cfg.resume:
+        raise ConfigError(
+            "resume=true is not supported with collector.kind=multisync: the observation "
+            "normalisation statistics live in the worker processes and are not checkpointed; "
+            "use collector.kind=fast or torchrl for resumable runs."
         )
     if int(cfg.checkpoint_every) <= 0:
         raise ConfigError(f"checkpoint_every must be positive, got {cfg.checkpoint_every}.")
@@ -238,7 +244,8 @@ class Trainer:
         fns = [lambda i=i: make_gym_env(spec, seed + 1000 * i) for i in range(n)]
         if cfg.collector.kind == "fast":
             return GymCollector(fns, self.actor, self.frames_per_batch, seed=seed)
-        return _TorchRLCollector(fns, self.actor, self.frames_per_batch, seed)
+        workers = int(cfg.collector.num_workers) if cfg.collector.kind == "multisync" else 0
+        return TorchRLCollector(spec, n, self.actor, self.frames_per_batch, seed, workers)
 
     # -- checkpointing --------------------------------------------------------------------
     def _state(self) -> dict:
@@ -442,6 +449,7 @@ class Trainer:
         finally:
             bar.close()
             f.close()
+            self.collector.shutdown()
         return self.finish()
 
     def finish(self) -> dict:
@@ -470,60 +478,3 @@ class Trainer:
             threshold=self.spec.threshold,
         )
         return summary
-
-
-class _TorchRLCollector:
-    """TorchRL's own ``Collector`` over ``GymWrapper`` environments (``collector.kind=torchrl``).
-
-    Slower per step than :class:`GymCollector` but any TorchRL transform or collector
-    option applies. It keeps the gymnasium envs in-process so their normalisation
-    statistics are checkpointed like the fast collector's.
-    """
-
-    def __init__(self, fns, actor, frames_per_batch, seed):
-        from torchrl.collectors import Collector
-        from torchrl.envs import GymWrapper, SerialEnv, TransformedEnv
-        from torchrl.envs.gym_like import default_info_dict_reader
-
-        self.envs = [fn() for fn in fns]
-        self._seed = seed
-        self.frames = 0
-
-        def wrap(env):
-            wrapped = GymWrapper(env, categorical_action_encoding=True)
-            reader = default_info_dict_reader(["raw_return"])
-            wrapped.set_info_dict_reader(reader)
-            return wrapped
-
-        wrapped = [wrap(env) for env in self.envs]
-        base = (
-            wrapped[0]
-            if len(wrapped) == 1
-            else SerialEnv(len(wrapped), [lambda w=w: w for w in wrapped])
-        )
-        self.env = TransformedEnv(base)
-        self._collector_cls = Collector
-        self.actor = actor
-        self.frames_per_batch = frames_per_batch
-        self._collector = None
-
-    def set_seed(self, seed):
-        self._seed = seed
-        self._collector = None
-
-    def __iter__(self):
-        from torchrl.envs import DoubleToFloat
-
-        if self._collector is None:
-            if not any(isinstance(t, DoubleToFloat) for t in self.env.transform):
-                self.env.append_transform(DoubleToFloat())
-            self.env.set_seed(self._seed)
-            self._collector = self._collector_cls(
-                self.env, self.actor, frames_per_batch=self.frames_per_batch, total_frames=-1
-            )
-        for batch in self._collector:
-            batch.set(
-                ("next", "episode_return"), batch.get(("next", "raw_return")).float().unsqueeze(-1)
-            )
-            self.frames += batch.numel()
-            yield batch
