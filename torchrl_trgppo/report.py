@@ -286,6 +286,58 @@ def plot_figures(runs: list[dict], out: Path) -> list[Path]:
     return written
 
 
+def write_readme(runs: list[dict], out: Path, table: str) -> None:
+    """``README.md`` beside the results: our table, the paper's, the figures."""
+    envs = sorted({r["env"] for r in runs})
+    counts = {(r["env"], r["algo"]) for r in runs}
+    paper = [
+        "| task | TRGPPO timesteps (x1000) | PPO timesteps (x1000) | TRGPPO return | PPO return |",
+        "|---|---|---|---|---|",
+    ]
+    for env in envs:
+        p = PAPER_TABLE.get(env)
+        if p:
+            paper.append(
+                f"| {env} | {p['trgppo'][0]} | {p['ppo'][0]} | {p['trgppo'][1]} | {p['ppo'][1]} |"
+            )
+    text = f"""# MuJoCo results, measured here
+
+{len(runs)} runs ({len(counts)} task x algorithm cells), 1M frames each unless the table says
+otherwise, on a 2-core CPU with the paper's settings (`configs/config.yaml`). Regenerate:
+
+```bash
+python examples/train.py -m hydra/launcher=cores seed=0,1,2 env=hopper,walker2d,halfcheetah \\
+    algo=ppo,trgppo progress=false logger=none hydra.sweep.dir=runs/mujoco
+python -m torchrl_trgppo.report runs/mujoco results/mujoco --copy-metrics
+```
+
+Each run's `metrics.csv` is in `<env>/<algo>/seed<k>/`; `summary.csv` has one row per run.
+Timesteps to threshold: the first frame count at which the mean return of the last 100
+episodes reaches the paper's threshold (Hopper, Walker2d, HalfCheetah 3000; Swimmer 90;
+Reacher -5), averaged over the runs that reach it. Average return: the last 40% of the
+training episodes. IQM: interquartile mean over seeds with a 95% percentile-bootstrap
+interval.
+
+## Ours
+
+{table}
+## The paper's (Gym v2 tasks on OpenAI Baselines)
+
+{chr(10).join(paper)}
+
+The paper ran Gym's v2 tasks on OpenAI Baselines; we run gymnasium's v5 tasks on TorchRL,
+so the numbers need not agree.
+
+## Figures
+
+![returns](returns.png)
+![max KL](kl_max.png)
+![upper clipping range](clip_upper_mean.png)
+![entropy](entropy.png)
+"""
+    (out / "README.md").write_text(text)
+
+
 def report(runs_dir, out_dir, copy_metrics: bool = False) -> list[dict]:
     """Summary CSV, table and figures for every run below ``runs_dir``."""
     out = Path(out_dir)
@@ -300,8 +352,9 @@ def report(runs_dir, out_dir, copy_metrics: bool = False) -> list[dict]:
                 dest.parent.mkdir(parents=True, exist_ok=True)
                 dest.write_bytes(Path(r["path"]).read_bytes())
     write_summary_csv(runs, out)
-    write_table(runs, out)
+    table = write_table(runs, out)
     plot_figures(runs, out)
+    write_readme(runs, out, table)
     return runs
 
 
