@@ -205,7 +205,8 @@ def test_klto_clip_equals_in_loss_bounds(kind, delta):
     from_keys = trg(td)
     for key in ("loss_objective", "clip_upper_mean", "clip_lower_min", "clip_fraction"):
         torch.testing.assert_close(from_keys[key], computed[key])
-    log_low, log_high = trg._bounds(td.exclude("clip_log_low", "clip_log_high"), trg_old(trg, td))
+    bare = td.exclude("clip_log_low", "clip_log_high")
+    log_low, log_high = trg._bounds(bare, trg_old(trg, td), bare.keys(True))
     torch.testing.assert_close(log_low, td["clip_log_low"])
     torch.testing.assert_close(log_high, td["clip_log_high"])
 
