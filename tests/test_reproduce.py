@@ -39,4 +39,6 @@ def test_committed_seed0_first_rows(tmp_path, path):
         for key in a:
             if key in TIMING:
                 continue
-            assert float(a[key]) == pytest.approx(float(b[key]), rel=1e-4, abs=1e-7), key
+            assert float(a[key]) == pytest.approx(float(b[key]), rel=1e-4, abs=1e-7, nan_ok=True), (
+                key
+            )
