@@ -347,3 +347,29 @@ def test_unsupported_distribution_is_named():
         actor(td)
     with pytest.raises(NotImplementedError, match="Beta"):
         KLToClip(actor, delta=0.05)(td)
+
+
+def test_composite_distributions_are_refused_by_name():
+    from tensordict.nn import (
+        CompositeDistribution,
+        ProbabilisticTensorDictModule,
+        ProbabilisticTensorDictSequential,
+    )
+
+    net = TensorDictModule(nn.Linear(OBS, 2), ["observation"], [("params", "a", "loc")])
+    prob = ProbabilisticTensorDictModule(
+        in_keys=["params"],
+        out_keys=[("a",), ("b",)],
+        distribution_class=CompositeDistribution,
+        distribution_kwargs={
+            "distribution_map": {
+                "a": torch.distributions.Normal,
+                "b": torch.distributions.Categorical,
+            }
+        },
+    )
+    actor = ProbabilisticTensorDictSequential(net, prob)
+    with pytest.raises(NotImplementedError, match="composite"):
+        KLToClip(actor, delta=0.1)
+    with pytest.raises(NotImplementedError, match="composite"):
+        TRGClipPPOLoss(actor, critic(), delta=0.1)

@@ -17,6 +17,7 @@ from torchrl_trgppo.modules import (
     check_trgppo_settings,
     is_discrete,
     old_distribution,
+    reject_composite,
     trgppo_log_bounds,
 )
 
@@ -154,6 +155,7 @@ class TRGClipPPOLoss(ClipPPOLoss):
         **kwargs,
     ):
         check_trgppo_settings(delta, clip_epsilon, method)
+        reject_composite(actor_network)
         # per-forward scratch space, mutated in place: attribute assignment on a
         # LossModule goes through nn.Module.__setattr__, which costs on every minibatch
         self._trg = {"bounds": None, "dist": None}

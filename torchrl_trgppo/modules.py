@@ -100,6 +100,20 @@ def _prob_module(actor) -> ProbabilisticTensorDictModule:
     )
 
 
+_COMPOSITE_MSG = (
+    "TRGPPO clipping bounds for composite (multi-head) action distributions are not "
+    "implemented: each head would need its own trust region. Use ClipPPOLoss or a "
+    "single-head policy."
+)
+
+
+def reject_composite(actor) -> None:
+    """Raise ``NotImplementedError`` for an actor with a composite (multi-head) distribution."""
+    cls = getattr(_prob_module(actor), "distribution_class", None)
+    if isinstance(cls, type) and issubclass(cls, CompositeDistribution):
+        raise NotImplementedError(_COMPOSITE_MSG)
+
+
 def old_distribution(actor, tensordict: TensorDictBase) -> D.Distribution:
     """Rebuild the behaviour policy from the parameters stored in ``tensordict``.
 
@@ -122,11 +136,7 @@ def old_distribution(actor, tensordict: TensorDictBase) -> D.Distribution:
         )
     dist = module.get_dist(tensordict)
     if isinstance(dist, CompositeDistribution):
-        raise NotImplementedError(
-            "TRGPPO clipping bounds for composite (multi-head) action distributions are not "
-            "implemented: each head would need its own trust region. Use ClipPPOLoss or a "
-            "single-head policy."
-        )
+        raise NotImplementedError(_COMPOSITE_MSG)
     return dist
 
 
@@ -298,6 +308,7 @@ class KLToClip(TensorDictModuleBase):
     ):
         super().__init__()
         self._prob_module = _prob_module(actor_network)
+        reject_composite(self._prob_module)
         check_trgppo_settings(delta, clip_epsilon, method)
         self.delta = delta
         self.clip_epsilon = float(clip_epsilon)
