@@ -335,6 +335,9 @@ so the numbers need not agree.
 ![upper clipping range](clip_upper_mean.png)
 ![entropy](entropy.png)
 """
+    notes = out / "NOTES.md"  # hand-written observations survive regeneration
+    if notes.is_file():
+        text += "\n" + notes.read_text()
     (out / "README.md").write_text(text)
 
 
