@@ -309,15 +309,115 @@ def test_gaussian_delta_rules_match_the_mode():
     for d in (1, 3, 6, 17):
         for eps in (0.1, 0.2, 0.3):
             zero = torch.zeros(1, d, dtype=torch.float64)
-            _, log_high = gaussian_log_bounds(zero, gaussian_delta_from_epsilon(eps, d, "upper"))
-            log_low, _ = gaussian_log_bounds(zero, gaussian_delta_from_epsilon(eps, d, "lower"))
+            for method in ("exact", "isotropic"):
+                up = gaussian_delta_from_epsilon(eps, d, "upper")
+                _, log_high = gaussian_log_bounds(zero, up, method)
+                log_low, _ = gaussian_log_bounds(zero, gaussian_delta_from_epsilon(eps, d, "lower"))
+                assert abs(log_high.exp().item() - (1 + eps)) < 1e-9
+                assert abs(log_low.exp().item() - (1 - eps)) < 1e-9
+            # the released code's rule with its reverse-KL bounds: u(0) = 1 + eps exactly
+            ref = gaussian_delta_from_epsilon(eps, d, rule="reference")
+            log_low, log_high = gaussian_log_bounds(zero, ref, "reference")
             assert abs(log_high.exp().item() - (1 + eps)) < 1e-9
+            assert 1 - eps < log_low.exp().item() < 1  # narrower than PPO below: ~0.84
+            ref_low = gaussian_delta_from_epsilon(eps, d, "lower", rule="reference")
+            log_low, _ = gaussian_log_bounds(zero, ref_low, "reference")
             assert abs(log_low.exp().item() - (1 - eps)) < 1e-9
-    # the figures of the math note
-    assert round(gaussian_delta_from_epsilon(0.2, 1, rule="reference"), 3) == 0.058
-    assert round(gaussian_delta_from_epsilon(0.2, 1), 4) == 0.0431
-    assert round(gaussian_delta_from_epsilon(0.2, 6, rule="reference"), 4) == 0.0085
-    assert round(gaussian_delta_from_epsilon(0.2, 6), 4) == 0.0081
+    # the upper side is the default
+    assert gaussian_delta_from_epsilon(0.2, 6) == gaussian_delta_from_epsilon(0.2, 6, "upper")
+    # the released code's values (reference-code.md): eps = 0.2, d = 3, 6, 17
+    assert round(gaussian_delta_from_epsilon(0.2, 3, rule="reference"), 6) == 0.010645
+    assert round(gaussian_delta_from_epsilon(0.2, 6, rule="reference"), 6) == 0.005430
+    assert round(gaussian_delta_from_epsilon(0.2, 17, rule="reference"), 6) == 0.001941
+    # written out independently: L = -2 log(1.2)/d, delta = d(-L + e^L - 1)/2
+    for d in (3, 6, 17):
+        big_l = -2 * math.log(1.2) / d
+        want = d * (-big_l + math.exp(big_l) - 1) / 2
+        assert gaussian_delta_from_epsilon(0.2, d, rule="reference") == pytest.approx(want, 1e-12)
+    # the consistent rule's figures: d = 1 upper 0.0377, lower 0.0431; d = 6 lower 0.0081
+    assert round(gaussian_delta_from_epsilon(0.2, 1), 4) == 0.0377
+    assert round(gaussian_delta_from_epsilon(0.2, 1, "lower"), 4) == 0.0431
+    assert round(gaussian_delta_from_epsilon(0.2, 6, "lower"), 4) == 0.0081
+
+
+def _reverse_kl_1d(m: float, log_v: float) -> float:
+    # KL(N(m, v) || N(0, 1)), written out
+    return 0.5 * (math.exp(log_v) + m * m - 1.0 - log_v)
+
+
+def _log_ratio_1d(a: float, m: float, log_v: float) -> float:
+    # log N(a; m, v) - log N(a; 0, 1)
+    return -0.5 * log_v - (a - m) ** 2 / (2 * math.exp(log_v)) + a * a / 2
+
+
+def _reference_bounds_scipy(a: float, budget: float) -> tuple[float, float]:
+    """The released code's 1-D problem solved independently: for each side, SLSQP over
+    (m, log v) of the log ratio at ``a`` subject to KL(new || old) <= budget, then polished
+    by brentq on the active constraint along the optimiser's own direction."""
+    out = []
+    for sign in (-1.0, 1.0):
+        best = None
+        for x0 in ([0.0, 0.0], [sign * 0.1 * a, -sign * 0.05], [0.05, 0.05], [-0.05, -0.05]):
+            res = optimize.minimize(
+                lambda x, sign=sign: -sign * _log_ratio_1d(a, x[0], x[1]),
+                np.array(x0),
+                method="SLSQP",
+                constraints=[{"type": "ineq", "fun": lambda x: budget - _reverse_kl_1d(*x)}],
+                options={"ftol": 1e-15, "maxiter": 2000},
+            )
+            if _reverse_kl_1d(*res.x) <= budget * (1 + 1e-6):
+                val = _log_ratio_1d(a, *res.x)
+                if best is None or sign * val > sign * best[0]:
+                    best = (val, res.x)
+        # the optimum lies on the constraint: scale the optimiser's point onto it exactly
+        x = best[1]
+        s = optimize.brentq(lambda s: _reverse_kl_1d(*(s * x)) - budget, 0.5, 1.5, xtol=1e-15)
+        out.append(_log_ratio_1d(a, *(s * x)))
+    return out[0], out[1]
+
+
+@pytest.mark.parametrize("d", [1, 3, 6, 17])
+def test_reference_method_matches_an_independent_reverse_kl_solve(d):
+    """method='reference': rho = ||z||/sqrt(d), budget delta/d, KL(new||old), ratio ** d."""
+    rng = np.random.default_rng(d)
+    delta = gaussian_delta_from_epsilon(0.2, d, rule="reference")
+    zs = [np.zeros(d), np.full(d, 0.5), rng.normal(size=d), 3 * rng.normal(size=d)]
+    zs.append(np.eye(d)[0] * 3.5 * math.sqrt(d))  # rho = 3.5
+    z = torch.tensor(np.stack(zs))
+    log_low, log_high = gaussian_log_bounds(z, delta, "reference")
+    for i, zi in enumerate(zs):
+        rho = float(np.linalg.norm(zi)) / math.sqrt(d)
+        ref_low, ref_high = _reference_bounds_scipy(rho, delta / d)
+        assert _rel(float(log_high[i]), d * ref_high) <= 1e-6, (d, rho)
+        assert _rel(float(log_low[i]), d * ref_low) <= 1e-6, (d, rho)
+
+
+def test_reference_method_against_the_released_code_figure():
+    # reference-code.md: a = 3.5, budget 0.01 gives u = 2.928 (new||old) vs 3.125 (old||new)
+    z = torch.tensor([[3.5]], dtype=torch.float64)
+    assert round(gaussian_log_bounds(z, 0.01, "reference")[1].exp().item(), 3) == 2.928
+    assert round(gaussian_log_bounds(z, 0.01, "isotropic")[1].exp().item(), 3) == 3.125
+    # float32 in, float32 out, same answer to float32 precision
+    lo32, hi32 = gaussian_log_bounds(z.float(), 0.01, "reference")
+    assert hi32.dtype == torch.float32
+    assert abs(hi32.exp().item() - 2.928) < 1e-3
+
+
+def test_reference_method_is_isotropic_in_z_and_batched():
+    torch.manual_seed(0)
+    z = torch.randn(4, 7, 6, dtype=torch.float64)
+    lo, hi = gaussian_log_bounds(z, 0.005, "reference")
+    assert lo.shape == hi.shape == (4, 7)
+    # only ||z|| matters: a rotated z gives the same bounds
+    q, _ = torch.linalg.qr(torch.randn(6, 6, dtype=torch.float64))
+    lo_r, hi_r = gaussian_log_bounds(z @ q, 0.005, "reference")
+    torch.testing.assert_close(hi_r, hi)
+    torch.testing.assert_close(lo_r, lo)
+    # wider for less likely actions, never below 1 above / above 1 below
+    radii = torch.linspace(0, 5, 50, dtype=torch.float64)[:, None] * torch.ones(1, 6)
+    lo, hi = gaussian_log_bounds(radii, 0.005, "reference")
+    assert bool((hi.diff() > 0).all()) and bool((lo.diff() < 0).all())
+    assert bool((hi >= 0).all()) and bool((lo <= 0).all())
 
 
 def test_discrete_delta_rule_never_narrower_than_ppo():

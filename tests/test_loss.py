@@ -17,6 +17,7 @@ from torchrl.modules import (
     TanhNormal,
     ValueOperator,
 )
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import ClipPPOLoss
 
 from torchrl_trgppo import KLToClip, TRGClipPPOLoss
@@ -69,7 +70,8 @@ def batch(actor, seed=2):
     mask = torch.ones(B, N_ACTIONS, dtype=torch.bool)
     mask[::3, 0] = False  # some actions unavailable (read by MaskedCategorical only)
     td["action_mask"] = mask
-    with torch.no_grad():
+    # sampled actions, as a collector takes them (the default would be the mode: z = 0)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         actor(td)
     td["advantage"] = torch.randn(B, 1)
     td["state_value"] = torch.randn(B, 1)
@@ -112,18 +114,21 @@ def test_vanishing_trust_region_equals_clip_ppo(kind):
     assert out_t["clip_wider_fraction"] == 0
 
 
-@pytest.mark.parametrize("kind", ["tanh_normal", "categorical"])
-def test_never_clips_more_than_ppo(kind):
+@pytest.mark.parametrize(
+    "kind,side", [("tanh_normal", "upper"), ("tanh_normal", "lower"), ("categorical", "upper")]
+)
+def test_never_clips_more_than_ppo(kind, side):
     actor = gaussian_actor() if kind == "tanh_normal" else categorical_actor()
     td = batch(actor)
     perturb(actor, scale=0.05)
     ppo = ClipPPOLoss(actor, critic(), clip_epsilon=0.2)
-    trg = TRGClipPPOLoss(actor, critic(), clip_epsilon=0.2, delta="auto")
+    trg = TRGClipPPOLoss(actor, critic(), clip_epsilon=0.2, delta="auto", delta_side=side)
     clip_ppo = ppo(td)["clip_fraction"]
     assert 0.1 < clip_ppo < 0.9
     out = trg(td)
     assert out["clip_fraction"] <= clip_ppo
-    assert out["clip_fraction"] < clip_ppo  # and strictly fewer on this batch
+    if side == "lower" or kind == "categorical":  # the larger delta: strictly fewer here
+        assert out["clip_fraction"] < clip_ppo
     assert out["clip_upper_mean"] >= 1.2 - 1e-6 and out["clip_lower_mean"] <= 0.8 + 1e-6
     assert out["clip_upper_max"] >= out["clip_upper_mean"]
     assert out["clip_lower_min"] <= out["clip_lower_mean"]
@@ -373,3 +378,46 @@ def test_composite_distributions_are_refused_by_name():
         KLToClip(actor, delta=0.1)
     with pytest.raises(NotImplementedError, match="composite"):
         TRGClipPPOLoss(actor, critic(), delta=0.1)
+
+
+def test_reference_method_does_not_truncate():
+    """method='reference' (algo=trgppo_paper): the released code's bounds, untruncated."""
+    actor = gaussian_actor(IndependentNormal)
+    td = batch(actor)
+    perturb(actor, scale=0.05)
+    trg = TRGClipPPOLoss(actor, critic(), clip_epsilon=0.2, method="reference")
+    assert trg.truncate is False
+    out = trg(td)
+    assert out["clip_lower_min"] < 0.8  # far from the mode wider than PPO's ...
+    assert out["clip_upper_mean"] >= 1.2 - 1e-6  # u(0) = 1 + eps under the code's delta
+    # the module gives the same bounds and keeps them untruncated too
+    kl = KLToClip(actor, clip_epsilon=0.2, method="reference")
+    assert kl.truncate is False
+    kl(td)
+    # ... near it about 0.84, narrower than PPO's 0.8, and kept as it is
+    assert bool((td["clip_log_low"] > math.log(0.8)).any())
+    torch.testing.assert_close(
+        trg(td)["clip_lower_mean"], out["clip_lower_mean"]
+    )  # the loss reads the module's bounds unchanged
+    # opting back in to the truncation
+    out_t = TRGClipPPOLoss(actor, critic(), method="reference", truncate=True)(
+        td.exclude("clip_log_low", "clip_log_high")
+    )
+    assert out_t["clip_lower_mean"] <= 0.8 + 1e-6
+    with pytest.raises(ValueError, match="delta_side"):
+        KLToClip(actor, delta_side="middle")
+    with pytest.raises(ValueError, match="method"):
+        TRGClipPPOLoss(actor, critic(), method="tabular")
+
+
+def test_anneal_factor_shrinks_the_range_in_ratio_space():
+    actor = categorical_actor()
+    td = batch(actor)
+    full = KLToClip(actor, delta=0.001, truncate=False)(td.clone())
+    half = KLToClip(actor, delta=0.001, truncate=False, anneal_factor=0.5)(td.clone())
+    torch.testing.assert_close(
+        half["clip_log_high"].exp() - 1, 0.5 * (full["clip_log_high"].exp() - 1)
+    )
+    torch.testing.assert_close(
+        1 - half["clip_log_low"].exp(), 0.5 * (1 - full["clip_log_low"].exp())
+    )

@@ -20,7 +20,8 @@ Public functions:
 
 * :func:`discrete_log_bounds` -- any categorical policy (Eq. 4 of the paper).
 * :func:`gaussian_log_bounds` -- diagonal Gaussian (and tanh-squashed Gaussian) policies,
-  exact solution (default) or the paper's isotropic reduction.
+  exact solution (default), the paper's isotropic reduction as its text states it, or
+  the released code's (``"reference"``: reverse KL, untruncated).
 * :func:`discrete_delta_from_epsilon`, :func:`gaussian_delta_from_epsilon` -- the
   epsilon-matched choices of ``delta``.
 * :func:`truncate_log_bounds` -- PPO's truncation.
@@ -43,6 +44,10 @@ __all__ = [
     "gaussian_log_bounds",
     "truncate_log_bounds",
 ]
+
+GAUSSIAN_METHODS = ("exact", "isotropic", "reference")
+DELTA_SIDES = ("upper", "lower")
+DELTA_RULES = ("consistent", "reference")
 
 # Newton steps. Both solvers start from a second-order estimate and reach float64
 # round-off in 4 (discrete) and 5 (Gaussian) steps over the tested range; the rest is
@@ -347,24 +352,50 @@ def _gaussian_family_log_ratio(tau: torch.Tensor, z2: torch.Tensor) -> torch.Ten
     return (-0.5 * log_s + 0.5 * z2 * t * (1 + z2) / (1 + tz2)).sum(-1)
 
 
-def _gaussian_roots(z2: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _reverse_family_kl_and_grad(tau: torch.Tensor, a2: torch.Tensor):
+    """KL(new || old) along the optimal family of the released code's 1-D problem.
+
+    Old policy N(0, 1), new N(m, v); the Lagrangian of ``max/min log r`` subject to
+    ``KL(new || old) = (v + m^2 - 1 - log v) / 2 <= delta`` gives ``m = tau a`` and
+    ``v = (1 - tau)(1 + tau (1 - tau) a^2)``. ``v - 1 = tau((1-tau)^2 a^2 - 1)`` is
+    formed directly so that ``v - 1 - log v`` keeps its digits at small delta.
+    """
+    t = tau.unsqueeze(-1)
+    one_m_t = 1 - t
+    w = 1 + t * one_m_t * a2
+    vm1 = t * (one_m_t * one_m_t * a2 - 1)
+    kl = 0.5 * (vm1 - torch.log1p(vm1) + t * t * a2)
+    dv = -w + one_m_t * (1 - 2 * t) * a2
+    grad = 0.5 * (dv * vm1 / (1 + vm1) + 2 * t * a2)
+    return kl.sum(-1), grad.sum(-1)
+
+
+def _reverse_family_log_ratio(tau: torch.Tensor, a2: torch.Tensor) -> torch.Tensor:
+    t = tau.unsqueeze(-1)
+    one_m_t = 1 - t
+    w = 1 + t * one_m_t * a2
+    vm1 = t * (one_m_t * one_m_t * a2 - 1)
+    return (-0.5 * torch.log1p(vm1) + 0.5 * a2 * t * (1 + one_m_t * a2) / w).sum(-1)
+
+
+def _family_roots(
+    kl_and_grad, z2: torch.Tensor, delta: torch.Tensor, pole_low: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``(tau_-, tau_+)`` with ``KL(tau) = delta`` on each side of 0: Newton in a bracket.
 
     KL is increasing in |tau| on each side and blows up at the ends of the family
-    (tau -> 1 and tau -> -1/max z^2). Newton starts from the quadratic estimate
-    ``KL ~ tau^2/4 sum(z^4 + 1)``; a step that leaves the current bracket
-    ``[inner, outer]`` is replaced by bisection, so the iterate never leaves the domain.
-    Both sides run as one stacked batch to halve the kernel launches.
+    (tau -> 1 and tau -> ``pole_low``). Newton starts from the quadratic estimate
+    ``KL ~ tau^2/4 sum(z^4 + 1)`` (the same for both families); a step that leaves the
+    current bracket ``[inner, outer]`` is replaced by bisection, so the iterate never
+    leaves the domain. Both sides run as one stacked batch to halve the kernel launches.
     """
     start = 2 * torch.sqrt(delta / (z2 * z2 + 1).sum(-1))
-    # -1/m, or -inf when every z_i = 0 (the range then only widens the variance)
-    pole_low = -1 / z2.amax(-1)
     outer = torch.stack([pole_low, torch.ones_like(pole_low)])
     inner = torch.zeros_like(outer)
     tau = torch.stack([torch.maximum(-start, 0.5 * pole_low), torch.clamp(start, max=0.5)])
     z2 = z2.expand(2, *z2.shape)
     for _ in range(_GAUSSIAN_NEWTON_STEPS):
-        kl, grad = _gaussian_kl_and_grad(tau, z2)
+        kl, grad = kl_and_grad(tau, z2)
         beyond = kl > delta
         outer = torch.where(beyond, tau, outer)
         inner = torch.where(beyond, inner, tau)
@@ -373,6 +404,18 @@ def _gaussian_roots(z2: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor
         finite_outer = torch.where(torch.isinf(outer), 2 * tau - 1, outer)
         tau = torch.where(inside, newton, 0.5 * (inner + finite_outer))
     return tau[0], tau[1]
+
+
+def _gaussian_roots(z2: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    # -1/m, or -inf when every z_i = 0 (the range then only widens the variance)
+    return _family_roots(_gaussian_kl_and_grad, z2, delta, -1 / z2.amax(-1))
+
+
+def _reverse_roots(a2: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    # v = 0 at tau = (1 - sqrt(1 + 4/a^2))/2, written without cancellation; -inf at a = 0
+    a2s = a2.squeeze(-1)
+    pole_low = -2 / (a2s + torch.sqrt(a2s * a2s + 4 * a2s))
+    return _family_roots(_reverse_family_kl_and_grad, a2, delta, pole_low)
 
 
 def gaussian_log_bounds(
@@ -400,9 +443,16 @@ def gaussian_log_bounds(
         delta: trust-region radius, a positive float or a tensor broadcasting against
             ``z.shape[:-1]``.
         method: ``"exact"`` (default): the exact solution above. ``"isotropic"``: the
-            reduction of the paper's released code, ``rho = ||z|| / sqrt(d)``, the 1-D
-            problem at ``z = rho`` with budget ``delta / d``, the ratio raised to the power
-            ``d``; exact for ``d = 1`` and equal ``|z_i|``, otherwise narrower.
+            reduction the paper's text describes, ``rho = ||z|| / sqrt(d)``, the 1-D
+            problem at ``z = rho`` with budget ``delta / d`` for ``KL(old || new)``, the
+            ratio raised to the power ``d``; exact for ``d = 1`` and equal ``|z_i|``,
+            otherwise narrower. ``"reference"``: the paper's released code
+            (``KL2Clip_reduce.py``), the same reduction but the 1-D problem solved for the
+            REVERSE divergence ``KL(new || old) = (v + m^2 - 1 - log v) / 2``, here
+            exactly (the code reads a float32 table); its new policies form the family
+            ``m = tau rho``, ``v = (1 - tau)(1 + tau (1 - tau) rho^2)``. The released
+            code does not truncate these bounds to PPO's range: callers that reproduce
+            it skip :func:`truncate_log_bounds`.
         validate: check the inputs (one host synchronisation).
 
     Returns:
@@ -425,77 +475,84 @@ def gaussian_log_bounds(
         raise ValueError(
             f"z must have a trailing action dimension of size >= 1, got shape {tuple(z.shape)}."
         )
-    if method not in ("exact", "isotropic"):
-        raise ValueError(f"method must be 'exact' or 'isotropic', got {method!r}.")
+    if method not in GAUSSIAN_METHODS:
+        raise ValueError(f"method must be one of {GAUSSIAN_METHODS}, got {method!r}.")
     out_dtype = z.dtype
     dtype = _compute_dtype(out_dtype, z.device)
     zc = z.to(dtype).clamp(-_MAX_ABS_Z, _MAX_ABS_Z)
     delta_t = _check_delta(delta, zc, validate)
     d = zc.shape[-1]
-    if method == "isotropic":
+    if method == "exact":
+        z2 = zc * zc
+        scale = 1
+    else:
         z2 = (zc * zc).mean(-1, keepdim=True)
         delta_t = delta_t / d
         scale = d
-    else:
-        z2 = zc * zc
-        scale = 1
     batch_shape = torch.broadcast_shapes(z2.shape[:-1], delta_t.shape)
     z2 = z2.expand(*batch_shape, z2.shape[-1])
     delta_t = delta_t.expand(batch_shape)
-    tau_low, tau_up = _gaussian_roots(z2, delta_t)
-    log_high = scale * _gaussian_family_log_ratio(tau_up, z2)
-    log_low = scale * _gaussian_family_log_ratio(tau_low, z2)
+    if method == "reference":
+        tau_low, tau_up = _reverse_roots(z2, delta_t)
+        log_ratio = _reverse_family_log_ratio
+    else:
+        tau_low, tau_up = _gaussian_roots(z2, delta_t)
+        log_ratio = _gaussian_family_log_ratio
+    log_high = scale * log_ratio(tau_up, z2)
+    log_low = scale * log_ratio(tau_low, z2)
     return log_low.clamp(max=0.0).to(out_dtype), log_high.clamp(min=0.0).to(out_dtype)
 
 
 def gaussian_delta_from_epsilon(
     clip_epsilon: float,
     action_dim: int,
-    side: str = "lower",
+    side: str = "upper",
     rule: str = "consistent",
 ) -> float:
     """Delta that makes TRGPPO's Gaussian range equal PPO's at the mode ``z = 0``.
 
-    The range is narrowest at the mode, so matching it there keeps every other sample's
-    range at least as wide as PPO's (before truncation). With ``d = action_dim``:
+    The range is narrowest at the mode, so matching one side there keeps that side of
+    every other sample's range at least as wide as PPO's (before truncation). With
+    ``d = action_dim`` and ``r = 1 + eps`` (``side="upper"``, the side the authors
+    chose: ``u(0) = 1 + eps``) or ``r = 1 - eps`` (``side="lower"``: ``l(0) = 1 - eps``,
+    the larger delta of the two):
 
-    * ``side="upper"``: :math:`\\delta = -\\log(1+\\epsilon) + \\frac d2((1+\\epsilon)^{2/d} - 1)`,
-      so that ``u(0) = 1 + eps``;
-    * ``side="lower"``: :math:`\\delta = -\\log(1-\\epsilon) + \\frac d2((1-\\epsilon)^{2/d} - 1)`,
-      so that ``l(0) = 1 - eps`` (the larger of the two);
-    * ``rule="reference"``: the formula of the paper's released code,
-      :math:`\\frac d2(-L + e^L - 1)` with :math:`L = -2\\log(1-\\epsilon)/d`, which matches
-      the lower side with the reverse KL (new || old); kept to reproduce the paper.
+    * ``rule="consistent"``, for the paper's ``KL(old || new)`` (methods ``"exact"`` and
+      ``"isotropic"``, which agree at the mode):
+      :math:`\delta = -\log r + \frac d2 (r^{2/d} - 1)`;
+    * ``rule="reference"``, the released code's ``cliprange2delta`` for its reverse
+      ``KL(new || old)`` (method ``"reference"``):
+      :math:`L = -2\log(r)/d,\ \delta = \frac d2 (-L + e^L - 1)`. With the upper side
+      (the code's ``adjusttype='base_clip_upper'``) it gives exactly ``u(0) = 1 + eps``
+      under ``method="reference"`` (and ``l(0)`` about 0.84 at eps = 0.2); eps = 0.2:
+      0.010645 (d = 3), 0.005430 (d = 6), 0.001941 (d = 17).
 
     This is the continuous-action counterpart of the discrete rule of Section 5.2.
 
     Args:
-        clip_epsilon: PPO's :math:`\\epsilon` in (0, 1).
+        clip_epsilon: PPO's :math:`\epsilon` in (0, 1).
         action_dim: the action dimension ``d >= 1``.
-        side: ``"lower"`` or ``"upper"`` (ignored by ``rule="reference"``).
-        rule: ``"consistent"`` or ``"reference"``.
+        side: ``"upper"`` (default) or ``"lower"``.
+        rule: ``"consistent"`` (default) or ``"reference"``.
 
     Example:
         >>> round(gaussian_delta_from_epsilon(0.2, 1), 4), round(
-        ...     gaussian_delta_from_epsilon(0.2, 1, rule="reference"), 4)
-        (0.0431, 0.0581)
+        ...     gaussian_delta_from_epsilon(0.2, 3, rule="reference"), 6)
+        (0.0377, 0.010645)
     """
     _check_epsilon(clip_epsilon)
     if isinstance(action_dim, bool) or not isinstance(action_dim, int) or action_dim < 1:
         raise ValueError(f"action_dim must be a positive integer, got {action_dim!r}.")
+    if side not in DELTA_SIDES:
+        raise ValueError(f"side must be one of {DELTA_SIDES}, got {side!r}.")
+    if rule not in DELTA_RULES:
+        raise ValueError(f"rule must be one of {DELTA_RULES}, got {rule!r}.")
     d = action_dim
+    log_r = math.log1p(clip_epsilon) if side == "upper" else math.log1p(-clip_epsilon)
     if rule == "reference":
-        big_l = -2 * math.log1p(-clip_epsilon) / d
+        big_l = -2 * log_r / d
         return d * (-big_l + math.expm1(big_l)) / 2
-    if rule != "consistent":
-        raise ValueError(f"rule must be 'consistent' or 'reference', got {rule!r}.")
-    if side == "upper":
-        r = 1 + clip_epsilon
-    elif side == "lower":
-        r = 1 - clip_epsilon
-    else:
-        raise ValueError(f"side must be 'lower' or 'upper', got {side!r}.")
-    return -math.log(r) + d / 2 * math.expm1(2 / d * math.log(r))
+    return -log_r + d / 2 * math.expm1(2 / d * log_r)
 
 
 # --------------------------------------------------------------------------------------

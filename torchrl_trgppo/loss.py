@@ -15,6 +15,7 @@ from torchrl_trgppo.kl2clip import truncate_log_bounds
 from torchrl_trgppo.modules import (
     _gaussian_parts,
     check_trgppo_settings,
+    default_truncate,
     is_discrete,
     old_distribution,
     reject_composite,
@@ -98,7 +99,15 @@ class TRGClipPPOLoss(ClipPPOLoss):
             uses the paper's epsilon-matched rules (see :class:`~torchrl_trgppo.KLToClip`).
             Defaults to ``"auto"``.
         clip_epsilon (float): PPO's :math:`\\epsilon`, the truncation range. Defaults to 0.2.
-        method (str): ``"exact"`` (default) or ``"isotropic"`` (the paper's reduction).
+        method (str): Gaussian bounds: ``"exact"`` (default), ``"isotropic"`` (the
+            reduction as the paper's text states it) or ``"reference"`` (the released
+            code's: reverse KL, untruncated); see :func:`~torchrl_trgppo.gaussian_log_bounds`.
+        delta_side (str): ``"upper"`` (default) or ``"lower"``: the side that
+            ``delta="auto"`` matches to PPO's at the mode (Gaussian policies).
+        truncate (bool or None): PPO's truncation of the range. Defaults to ``None``: on,
+            except for ``method="reference"`` (the released code has none).
+        anneal_factor (float): shrink bounds the loss computes itself towards 1 by this
+            factor (ratio space); see :class:`~torchrl_trgppo.KLToClip`. Defaults to 1.
         validate (bool): check the bound inputs for NaN/infinite values. Defaults to True.
         log_statistics (bool): add the clipping-range and KL statistics to the output.
             Defaults to True; a trainer that computes them once per batch turns it off.
@@ -150,11 +159,14 @@ class TRGClipPPOLoss(ClipPPOLoss):
         delta: float | torch.Tensor | str = "auto",
         clip_epsilon: float = 0.2,
         method: str = "exact",
+        delta_side: str = "upper",
+        truncate: bool | None = None,
+        anneal_factor: float = 1.0,
         validate: bool = True,
         log_statistics: bool = True,
         **kwargs,
     ):
-        check_trgppo_settings(delta, clip_epsilon, method)
+        check_trgppo_settings(delta, clip_epsilon, method, delta_side)
         reject_composite(actor_network)
         # per-forward scratch space, mutated in place: attribute assignment on a
         # LossModule goes through nn.Module.__setattr__, which costs on every minibatch
@@ -163,6 +175,9 @@ class TRGClipPPOLoss(ClipPPOLoss):
         super().__init__(actor_network, critic_network, clip_epsilon=clip_epsilon, **kwargs)
         self.delta = delta
         self.method = method
+        self.delta_side = delta_side
+        self.truncate = default_truncate(method, truncate)
+        self.anneal_factor = float(anneal_factor)
         self.validate = validate
 
     @property
@@ -232,6 +247,9 @@ class TRGClipPPOLoss(ClipPPOLoss):
                 self.method,
                 advantage=advantage,
                 validate=self.validate,
+                delta_side=self.delta_side,
+                truncate=self.truncate,
+                anneal_factor=self.anneal_factor,
             )
         batch_shape = tensordict.get(self.tensor_keys.sample_log_prob).shape
         if log_low.shape != batch_shape or log_high.shape != batch_shape:
@@ -240,6 +258,8 @@ class TRGClipPPOLoss(ClipPPOLoss):
                 f"{tuple(log_low.shape)}/{tuple(log_high.shape)}, but the log-prob has shape "
                 f"{tuple(batch_shape)}; they must match (one bound per sample)."
             )
+        if not self.truncate:
+            return log_low.detach(), log_high.detach()
         # idempotent for bounds KLToClip truncated with the same epsilon
         return truncate_log_bounds(log_low.detach(), log_high.detach(), self.clip_epsilon)
 

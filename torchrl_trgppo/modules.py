@@ -23,6 +23,8 @@ from torch import distributions as D
 from torchrl.modules.distributions import TanhNormal
 
 from torchrl_trgppo.kl2clip import (
+    DELTA_SIDES,
+    GAUSSIAN_METHODS,
     discrete_delta_from_epsilon,
     discrete_log_bounds,
     gaussian_delta_from_epsilon,
@@ -30,7 +32,15 @@ from torchrl_trgppo.kl2clip import (
     truncate_log_bounds,
 )
 
-__all__ = ["KLToClip", "is_discrete", "old_distribution", "trgppo_log_bounds", "whiten_action"]
+__all__ = [
+    "KLToClip",
+    "anneal_log_bounds",
+    "is_discrete",
+    "old_distribution",
+    "resolve_delta",
+    "trgppo_log_bounds",
+    "whiten_action",
+]
 
 _DISCRETE = (D.Categorical, D.OneHotCategorical)
 
@@ -147,12 +157,15 @@ def resolve_delta(
     method: str,
     log_prob: torch.Tensor | None = None,
     advantage: torch.Tensor | None = None,
+    delta_side: str = "upper",
 ):
     """The numeric delta for ``delta="auto"`` (the paper's epsilon-matched rules) or as given.
 
     Discrete: the per-batch rule of Section 5.2 (needs ``log_prob`` and ``advantage``).
-    Gaussian: the mode-matched lower-side rule, with the reference code's formula for
-    ``method="isotropic"`` so that that setting reproduces the paper as published.
+    Gaussian: the mode-matched rule of :func:`~torchrl_trgppo.gaussian_delta_from_epsilon`
+    on ``delta_side`` (default ``"upper"``, ``u(0) = 1 + eps``, the side the authors
+    chose), for ``KL(old || new)`` with ``method="exact"``/``"isotropic"`` and with the
+    released code's formula for its reverse divergence with ``method="reference"``.
     """
     if not (isinstance(delta, str) and delta == "auto"):
         return delta
@@ -165,8 +178,21 @@ def resolve_delta(
             )
         return discrete_delta_from_epsilon(log_prob, advantage, clip_epsilon)
     action_dim = dist.event_shape[-1] if len(dist.event_shape) else dist.batch_shape[-1]
-    rule = "reference" if method == "isotropic" else "consistent"
-    return gaussian_delta_from_epsilon(clip_epsilon, int(action_dim), "lower", rule)
+    rule = "reference" if method == "reference" else "consistent"
+    return gaussian_delta_from_epsilon(clip_epsilon, int(action_dim), delta_side, rule)
+
+
+def anneal_log_bounds(
+    log_low: torch.Tensor, log_high: torch.Tensor, factor: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Shrink a clipping range towards 1 in ratio space, as the released code's Atari runs.
+
+    ``u <- 1 + (u - 1) f`` and ``l <- 1 - (1 - l) f`` with ``f`` the remaining share of
+    training (``ppo2.py:499-500`` of the authors' code), in log space.
+    """
+    if factor == 1.0:
+        return log_low, log_high
+    return torch.log1p(torch.expm1(log_low) * factor), torch.log1p(torch.expm1(log_high) * factor)
 
 
 def trgppo_log_bounds(
@@ -178,8 +204,12 @@ def trgppo_log_bounds(
     method: str = "exact",
     advantage: torch.Tensor | None = None,
     validate: bool = True,
+    *,
+    delta_side: str = "upper",
+    truncate: bool = True,
+    anneal_factor: float = 1.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Truncated TRGPPO log clipping range (Eq. 3 and its truncation) for stored samples.
+    """TRGPPO log clipping range (Eq. 3, and its truncation) for stored samples.
 
     Args:
         dist: the old (behaviour) policy, see :func:`old_distribution`.
@@ -187,15 +217,19 @@ def trgppo_log_bounds(
         log_prob: the stored :math:`\\log\\pi_{old}(a|s)`, batch shape ``B``.
         delta: a positive float or tensor, or ``"auto"`` (see :func:`resolve_delta`).
         clip_epsilon: PPO's :math:`\\epsilon`, used for the truncation and ``"auto"``.
-        method: ``"exact"`` or ``"isotropic"`` (Gaussian policies only).
+        method: ``"exact"``, ``"isotropic"`` or ``"reference"`` (Gaussian policies only).
         advantage: needed by ``delta="auto"`` for categorical policies.
         validate: check inputs (one host synchronisation per call).
+        delta_side: the side ``delta="auto"`` matches to PPO's at the mode (Gaussian).
+        truncate: apply the paper's truncation to PPO's range (the released code does not).
+        anneal_factor: shrink the range towards 1 by this factor in ratio space (the
+            released code's Atari runs pass the remaining share of training).
 
     Returns:
-        ``(log_low, log_high)`` of shape ``B``, truncated so the range contains PPO's.
+        ``(log_low, log_high)`` of shape ``B``.
     """
     eps = float(clip_epsilon)
-    delta = resolve_delta(delta, dist, eps, method, log_prob, advantage)
+    delta = resolve_delta(delta, dist, eps, method, log_prob, advantage, delta_side)
     if is_discrete(dist):
         log_low, log_high = discrete_log_bounds(log_prob, delta, validate=validate)
     else:
@@ -208,7 +242,10 @@ def trgppo_log_bounds(
                 f"over the action dimension (use IndependentNormal/TanhNormal, or Normal "
                 f"with a summed log-prob)."
             )
-    return truncate_log_bounds(log_low, log_high, clip_epsilon)
+    log_low, log_high = anneal_log_bounds(log_low, log_high, anneal_factor)
+    if truncate:
+        return truncate_log_bounds(log_low, log_high, clip_epsilon)
+    return log_low, log_high
 
 
 class KLToClip(TensorDictModuleBase):
@@ -242,12 +279,22 @@ class KLToClip(TensorDictModuleBase):
     Keyword Args:
         delta (float, Tensor or "auto"): the trust-region radius :math:`\\delta`. ``"auto"``
             uses the paper's epsilon-matched rules: the per-batch rule of Section 5.2 for
-            categorical policies, and for Gaussian ones the rule that matches PPO's lower
-            ratio at the mode (the reference code's formula for ``method="isotropic"``).
-            Defaults to ``"auto"``.
+            categorical policies, and for Gaussian ones the rule that matches PPO's ratio
+            at the mode on ``delta_side`` (the released code's formula for its reverse
+            divergence with ``method="reference"``). Defaults to ``"auto"``.
         clip_epsilon (float): PPO's :math:`\\epsilon`, for the truncation and ``"auto"``.
             Defaults to 0.2.
-        method (str): ``"exact"`` (default) or ``"isotropic"``, the paper's reduction.
+        method (str): Gaussian bounds: ``"exact"`` (default), ``"isotropic"`` (the
+            reduction as the paper's text states it: ``KL(old || new)``, truncated) or
+            ``"reference"`` (the released code: reverse ``KL(new || old)``, untruncated).
+        delta_side (str): ``"upper"`` (default; ``u(0) = 1 + eps``, the authors' choice)
+            or ``"lower"`` (``l(0) = 1 - eps``, a larger delta), for ``delta="auto"`` on
+            Gaussian policies.
+        truncate (bool or None): apply PPO's truncation ``min(l, 1-eps)``,
+            ``max(u, 1+eps)``. Defaults to ``None``: on, except for ``method="reference"``.
+        anneal_factor (float): shrink every range towards 1 by this factor in ratio space,
+            ``u <- 1 + (u-1) f``; the released code's Atari runs set the remaining share of
+            training before each batch. Defaults to 1 (no annealing). A plain attribute.
         validate (bool): check the inputs for NaN/infinite values. Defaults to ``True``.
 
     Keys (change with :meth:`set_keys`): ``action`` ("action"), ``sample_log_prob``
@@ -304,15 +351,21 @@ class KLToClip(TensorDictModuleBase):
         delta: float | torch.Tensor | str = "auto",
         clip_epsilon: float = 0.2,
         method: str = "exact",
+        delta_side: str = "upper",
+        truncate: bool | None = None,
+        anneal_factor: float = 1.0,
         validate: bool = True,
     ):
         super().__init__()
         self._prob_module = _prob_module(actor_network)
         reject_composite(self._prob_module)
-        check_trgppo_settings(delta, clip_epsilon, method)
+        check_trgppo_settings(delta, clip_epsilon, method, delta_side)
         self.delta = delta
         self.clip_epsilon = float(clip_epsilon)
         self.method = method
+        self.delta_side = delta_side
+        self.truncate = default_truncate(method, truncate)
+        self.anneal_factor = float(anneal_factor)
         self.validate = validate
         self.tensor_keys = self._AcceptedKeys()
         keys = {}
@@ -376,14 +429,26 @@ class KLToClip(TensorDictModuleBase):
             self.method,
             advantage=advantage,
             validate=self.validate,
+            delta_side=self.delta_side,
+            truncate=self.truncate,
+            anneal_factor=self.anneal_factor,
         )
         tensordict.set(self.tensor_keys.log_low, log_low)
         tensordict.set(self.tensor_keys.log_high, log_high)
         return tensordict
 
 
-def check_trgppo_settings(delta, clip_epsilon, method) -> None:
-    """Fail early, naming the setting, on a bad delta, clip_epsilon or method."""
+def default_truncate(method: str, truncate: bool | None) -> bool:
+    """``truncate=None`` means the paper's truncation, except for the released code's bounds."""
+    if truncate is None:
+        return method != "reference"
+    if not isinstance(truncate, bool):
+        raise ValueError(f"truncate must be True, False or None, got {truncate!r}.")
+    return truncate
+
+
+def check_trgppo_settings(delta, clip_epsilon, method, delta_side: str = "upper") -> None:
+    """Fail early, naming the setting, on a bad delta, clip_epsilon, method or delta_side."""
     if isinstance(delta, str):
         if delta != "auto":
             raise ValueError(f"delta must be a positive number or 'auto', got {delta!r}.")
@@ -398,5 +463,7 @@ def check_trgppo_settings(delta, clip_epsilon, method) -> None:
         raise ValueError("clip_epsilon must be a single float for TRGPPO, not a tuple.")
     if not 0 < float(clip_epsilon) < 1:
         raise ValueError(f"clip_epsilon must lie in (0, 1), got {clip_epsilon!r}.")
-    if method not in ("exact", "isotropic"):
-        raise ValueError(f"method must be 'exact' or 'isotropic', got {method!r}.")
+    if method not in GAUSSIAN_METHODS:
+        raise ValueError(f"method must be one of {GAUSSIAN_METHODS}, got {method!r}.")
+    if delta_side not in DELTA_SIDES:
+        raise ValueError(f"delta_side must be one of {DELTA_SIDES}, got {delta_side!r}.")
