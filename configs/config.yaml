@@ -5,6 +5,7 @@
 # Baselines, as noted on each line.
 defaults:
   - _self_
+  - protocol: modern   # or paper: the authors' released training protocol
   - env: hopper
   - algo: trgppo
   - logger: csv
@@ -36,15 +37,22 @@ ppo:
   gae_lambda: 0.95
   critic_coeff: 0.25      # Baselines: vf_coef 0.5 times its 0.5 * MSE
   clip_value: true        # Baselines ppo2 clips the value update with eps
-  normalize_advantage: true  # Baselines: per minibatch
+  normalize_advantage: true  # Baselines: per minibatch (see the protocol's setting)
+  advantage_normalization: minibatch  # minibatch (the loss's) or batch (once after GAE)
   max_grad_norm: 0.5      # Baselines ppo2
   hidden: [64, 64]
 
+eval:
+  # a deterministic episode (the policy's mode) after every `every` updates on an env of
+  # its own with the run's observation statistics: metrics.csv's eval_return. 0: off
+  every: 1
+  episodes: 1
+
 hydra:
   run:
-    dir: runs/${env.name}/${algo.name}/seed${seed}
+    dir: runs/${protocol.name}/${env.name}/${algo.name}/seed${seed}
   sweep:
     dir: runs/sweep
-    subdir: ${env.name}/${algo.name}/seed${seed}
+    subdir: ${protocol.name}/${env.name}/${algo.name}/seed${seed}
   job:
     chdir: false

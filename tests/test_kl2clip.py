@@ -371,7 +371,7 @@ def _reference_bounds_scipy(a: float, budget: float) -> tuple[float, float]:
                     best = (val, res.x)
         # the optimum lies on the constraint: scale the optimiser's point onto it exactly
         x = best[1]
-        s = optimize.brentq(lambda s: _reverse_kl_1d(*(s * x)) - budget, 0.5, 1.5, xtol=1e-15)
+        s = optimize.brentq(lambda s, x=x: _reverse_kl_1d(*(s * x)) - budget, 0.5, 1.5, xtol=1e-15)
         out.append(_log_ratio_1d(a, *(s * x)))
     return out[0], out[1]
 
@@ -398,7 +398,7 @@ def test_reference_method_against_the_released_code_figure():
     assert round(gaussian_log_bounds(z, 0.01, "reference")[1].exp().item(), 3) == 2.928
     assert round(gaussian_log_bounds(z, 0.01, "isotropic")[1].exp().item(), 3) == 3.125
     # float32 in, float32 out, same answer to float32 precision
-    lo32, hi32 = gaussian_log_bounds(z.float(), 0.01, "reference")
+    _, hi32 = gaussian_log_bounds(z.float(), 0.01, "reference")
     assert hi32.dtype == torch.float32
     assert abs(hi32.exp().item() - 2.928) < 1e-3
 

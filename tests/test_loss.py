@@ -9,6 +9,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import (
     IndependentNormal,
     MaskedCategorical,
@@ -17,7 +18,6 @@ from torchrl.modules import (
     TanhNormal,
     ValueOperator,
 )
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import ClipPPOLoss
 
 from torchrl_trgppo import KLToClip, TRGClipPPOLoss

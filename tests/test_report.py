@@ -62,3 +62,41 @@ def test_report_on_real_runs(tmp_path):
     assert sorted(r["avg_return_last40"] for r in again) == sorted(
         r["avg_return_last40"] for r in runs
     )
+
+
+def test_paper_style_metrics_on_known_curves():
+    """Seed-averaged curve: first iteration at the threshold, mean of the last 40%."""
+    frames = np.arange(1, 11) * 1000
+    a = np.array([0, 1, 2, 3, 4, 5, 6, 7, 8, 9], dtype=float)
+    b = np.array([0, 1, 2, 5, 6, 5, 6, 7, 8, 11], dtype=float)
+    c = np.array([0, 1, 2, 1, 2, 5, 6, 7, 8, 10, 99], dtype=float)  # longer: cut
+    # mean curve: 0 1 2 3 4 5 6 7 8 10; reaches 4 first at iteration 5 (frames 5000)
+    out = report.paper_style_metrics([a, b, c], frames, threshold=4.0)
+    assert out == {"timesteps_to_threshold": 5000, "avg_return_last40": 7.75, "seeds": 3}
+    # no seed reaching it alone is not the question: the MEAN curve must reach it
+    assert report.paper_style_metrics([a, b], frames, 100.0)["timesteps_to_threshold"] is None
+    # a NaN iteration (no evaluation) is skipped, not zero
+    nan = a.copy()
+    nan[-1] = np.nan
+    assert report.paper_style_metrics([nan], frames)["avg_return_last40"] == pytest.approx(7.0)
+
+
+def test_report_reads_protocols_apart(tmp_path):
+    for protocol in ("modern", "paper"):
+        with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+            cfg = compose(
+                "config",
+                overrides=["env=hopper", "algo=ppo", f"protocol={protocol}", "total_frames=512",
+                           "ppo.frames_per_batch=256", "ppo.epochs=1", "progress=false"],
+            )  # fmt: skip
+        Trainer(cfg, tmp_path / "runs" / protocol).run(progress=False)
+    out = tmp_path / "out"
+    runs = report.report(tmp_path / "runs", out, copy_metrics=True)
+    assert sorted(r["protocol"] for r in runs) == ["modern", "paper"]
+    assert (out / "paper" / "hopper" / "ppo" / "seed0" / "metrics.csv").is_file()
+    assert (out / "hopper" / "ppo" / "seed0" / "metrics.csv").is_file()
+    assert sorted(r["protocol"] for r in report.find_runs(out)) == ["modern", "paper"]
+    table = (out / "table.md").read_text()
+    assert "| paper | hopper | ppo | 1 |" in table and "Paper-style" in table
+    with open(out / "summary.csv") as f:
+        assert {r["protocol"] for r in csv.DictReader(f)} == {"modern", "paper"}

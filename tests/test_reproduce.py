@@ -15,11 +15,22 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from torchrl_trgppo.cli import CONFIG_DIR
+from torchrl_trgppo.kl2clip import gaussian_delta_from_epsilon
 from torchrl_trgppo.trainer import Trainer
 
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "mujoco"
 TIMING = {"fps", "time_s", "collect_s", "prepare_s", "update_s"}
 COMMITTED = sorted(RESULTS.glob("hopper/*/seed0/metrics.csv"))
+
+
+# The committed runs predate the corrected delta rule: they matched PPO's LOWER ratio at
+# the mode (trgppo), and trgppo_isotropic used the released code's formula on that side.
+MADE_WITH = {
+    "trgppo": ["algo.delta_side=lower"],
+    "trgppo_isotropic": [
+        f"algo.delta={gaussian_delta_from_epsilon(0.2, 3, 'lower', rule='reference')!r}"
+    ],
+}
 
 
 @pytest.mark.skipif(not COMMITTED, reason="no committed hopper seed-0 runs")
@@ -28,7 +39,8 @@ def test_committed_seed0_first_rows(tmp_path, path):
     algo = path.parts[-3]
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
         cfg = compose("config", overrides=["env=hopper", f"algo={algo}", "seed=0",
-                                           "stop_at_frames=4096", "logger=none"])  # fmt: skip
+                                           "stop_at_frames=4096", "logger=none",
+                                           *MADE_WITH.get(algo, [])])  # fmt: skip
     Trainer(cfg, tmp_path).run(progress=False)
     with open(tmp_path / "metrics.csv") as f:
         ours = list(csv.DictReader(f))
@@ -37,7 +49,7 @@ def test_committed_seed0_first_rows(tmp_path, path):
     assert len(ours) == 2
     for a, b in zip(ours, committed):
         for key in a:
-            if key in TIMING:
+            if key in TIMING or key not in b:  # columns added since (eval_return)
                 continue
             assert float(a[key]) == pytest.approx(float(b[key]), rel=1e-4, abs=1e-7, nan_ok=True), (
                 key

@@ -49,6 +49,7 @@ def test_every_env_and_algo_composes():
     assert set(ALGOS) == {
         "trgppo",
         "trgppo_isotropic",
+        "trgppo_paper",
         "ppo",
         "ppo_entropy",
         "ppo_wide",
@@ -56,6 +57,9 @@ def test_every_env_and_algo_composes():
     }
     for env in ENVS:
         for algo in ALGOS:
+            for protocol in ("modern", "paper"):
+                cfg = cfg_for(f"env={env}", f"algo={algo}", f"protocol={protocol}")
+                assert cfg.protocol.name == protocol
             cfg = cfg_for(f"env={env}", f"algo={algo}")
             assert cfg.env.name == env and cfg.algo.name == algo
             assert cfg.total_frames > 0 and cfg.ppo.frames_per_batch % cfg.ppo.minibatch_size == 0
@@ -90,7 +94,8 @@ def test_a_few_iterations_end_to_end(tmp_path, env, algo):
 
 @pytest.mark.parametrize("kind", ["torchrl", "multisync"])
 def test_torchrl_collectors(tmp_path, kind):
-    cfg = cfg_for("env=cartpole", f"collector.kind={kind}", "total_frames=512", *SMALL)
+    evals = ["eval.every=0"] if kind == "multisync" else []
+    cfg = cfg_for("env=cartpole", f"collector.kind={kind}", "total_frames=512", *evals, *SMALL)
     summary = Trainer(cfg, tmp_path).run(progress=False)
     assert summary["frames"] == 512
     assert float(rows(tmp_path / "metrics.csv")[-1]["kl_max"]) >= 0
@@ -177,6 +182,12 @@ def test_sigkill_and_resume_lose_at_most_one_interval(tmp_path):
         (["stop_at_frames=0"], "stop_at_frames"),
         (["collector.kind=ray"], "collector.kind"),
         (["collector.kind=multisync", "resume=true"], "multisync"),
+        (["algo.method=tabular"], "algo.method"),
+        (["algo.delta_side=both"], "algo.delta_side"),
+        (["algo=trgppo_paper", "algo.discrete_variant=atari"], "algo.discrete_variant"),
+        (["ppo.advantage_normalization=epoch"], "ppo.advantage_normalization"),
+        (["eval.episodes=0"], "eval"),
+        (["collector.kind=multisync"], "eval.every"),
     ],
 )
 def test_bad_configuration_names_the_setting(tmp_path, overrides, setting):
@@ -192,3 +203,66 @@ def test_bad_configuration_from_the_command_line(tmp_path):
     assert out.returncode != 0 and "env" in out.stderr and "pacman" in out.stderr
     out = run_cli(tmp_path / "z", "algo=sac", timeout=60)
     assert out.returncode != 0 and "algo" in out.stderr
+
+
+def test_protocol_paper_settings_compose():
+    paper, modern = cfg_for("protocol=paper"), cfg_for()
+    assert modern.protocol.name == "modern"  # the default stays
+    assert (paper.ppo.lr, paper.ppo.anneal_lr, paper.collector.num_envs) == (3e-4, False, 2)
+    assert paper.ppo.frames_per_batch // paper.ppo.minibatch_size == 32
+    assert paper.ppo.advantage_normalization == "batch"
+    assert (paper.protocol.clip_action, paper.protocol.reset_return_at_done) == (False, False)
+    assert paper.protocol.time_limit_terminal and not modern.protocol.time_limit_terminal
+    assert paper.protocol.log_std_init == 0.0
+    assert cfg_for("protocol=paper", "env=halfcheetah").protocol.log_std_init == -1.34
+    assert cfg_for("env=halfcheetah").protocol.log_std_init == 0.0
+
+
+def test_protocol_paper_runs_with_constant_lr_and_an_eval_return_on_every_row(tmp_path):
+    cfg = cfg_for("protocol=paper", "algo=trgppo_paper", "total_frames=768", *SMALL)
+    trainer = Trainer(cfg, tmp_path)
+    # the paper's protocol, as built: raw actions, running return kept, batch-wise advantages
+    env = trainer.collector.envs[0]
+    wrappers = []
+    while hasattr(env, "env"):
+        wrappers.append(type(env).__name__)
+        env = env.env
+    assert "ClipAction" not in wrappers
+    norms = [e for e in trainer.collector.envs]
+    assert len(norms) == 2
+    assert not trainer.loss.normalize_advantage and trainer.batch_advantage_norm
+    assert not trainer.loss.truncate and trainer.kl_to_clip.method == "reference"
+    summary = trainer.run(progress=False)
+    assert summary["protocol"] == "paper"
+    table = rows(tmp_path / "metrics.csv")
+    assert len(table) == 3
+    assert {r["lr"] for r in table} == {"0.0003"}
+    for r in table:
+        assert r["eval_return"] not in ("", "nan")
+    # the modern protocol anneals and evaluates as well
+    Trainer(cfg_for("total_frames=768", *SMALL), tmp_path / "m").run(progress=False)
+    modern = rows(tmp_path / "m" / "metrics.csv")
+    assert float(modern[0]["lr"]) > float(modern[-1]["lr"])
+    assert all(r["eval_return"] not in ("", "nan") for r in modern)
+
+
+def test_halfcheetah_paper_log_std(tmp_path):
+    trainer = Trainer(cfg_for("protocol=paper", "env=halfcheetah", "total_frames=256", *SMALL),
+                      tmp_path)  # fmt: skip
+    scale = [p for n, p in trainer.actor.named_parameters() if "scale" in n]
+    assert len(scale) == 1 and torch.allclose(scale[0], torch.full_like(scale[0], -1.34))
+
+
+def test_released_atari_variant_for_categorical_policies(tmp_path):
+    cfg = cfg_for("env=cartpole", "algo=trgppo_paper", "algo.discrete_variant=released_atari",
+                  "total_frames=768", *SMALL)  # fmt: skip
+    trainer = Trainer(cfg, tmp_path)
+    assert trainer.kl_to_clip.delta == 0.001 and not trainer.kl_to_clip.truncate
+    assert trainer.anneal_bounds
+    trainer.run(progress=False)
+    # annealed with the remaining training: at the third of three batches 1 - 512/768
+    assert trainer.kl_to_clip.anneal_factor == pytest.approx(1 / 3)
+    text = Trainer(cfg_for("env=cartpole", "algo=trgppo_paper", "total_frames=256", *SMALL),
+                   tmp_path / "t")  # fmt: skip
+    assert text.kl_to_clip.delta == "auto" and text.kl_to_clip.truncate
+    assert not text.anneal_bounds

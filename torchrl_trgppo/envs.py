@@ -23,9 +23,11 @@ __all__ = [
     "BaselinesNormalize",
     "EnvSpec",
     "RawReturn",
+    "frozen_normalization_view",
     "load_normalization_state",
     "make_gym_env",
     "normalization_state",
+    "share_normalization",
 ]
 
 
@@ -39,6 +41,10 @@ class EnvSpec:
     obs_norm: bool = True
     reward_norm: bool = True
     clip: float = 10.0
+    # the paper's protocol sends the raw Gaussian action (the authors' run.py) ...
+    clip_action: bool = True
+    # ... and keeps Baselines' running return across episode ends (vec_normalize.py:49-56)
+    reset_return_at_done: bool = True
 
 
 class RawReturn(gym.Wrapper):
@@ -99,12 +105,16 @@ class BaselinesNormalize(gym.Wrapper):
         clip: float = 10.0,
         gamma: float = 0.99,
         epsilon: float = 1e-8,
+        reset_return_at_done: bool = True,
     ):
         super().__init__(env)
         self.obs_rms = _RunningMeanStd(env.observation_space.shape) if obs else None
         self.ret_rms = _RunningMeanStd(()) if reward else None
         self.ret = 0.0
         self.clip, self.gamma, self.epsilon = clip, gamma, epsilon
+        self.reset_return_at_done = reset_return_at_done
+        # an evaluation copy reads the training statistics and must not move them
+        self.update = True
         if obs:
             self.observation_space = gym.spaces.Box(
                 -clip, clip, env.observation_space.shape, np.float64
@@ -113,25 +123,47 @@ class BaselinesNormalize(gym.Wrapper):
     def _obs(self, obs):
         if self.obs_rms is None:
             return obs
-        self.obs_rms.update(obs)
+        if self.update:
+            self.obs_rms.update(obs)
         out = (obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + self.epsilon)
         return np.clip(out, -self.clip, self.clip)
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
-        self.ret = 0.0
+        if self.reset_return_at_done:
+            self.ret = 0.0
         return self._obs(obs), info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        if self.ret_rms is not None:
+        if self.ret_rms is not None and self.update:
             self.ret = self.ret * self.gamma + reward
             self.ret_rms.update(self.ret)
             reward = reward / np.sqrt(self.ret_rms.var + self.epsilon)
             reward = float(np.clip(reward, -self.clip, self.clip))
-            if terminated or truncated:
+            if (terminated or truncated) and self.reset_return_at_done:
                 self.ret = 0.0
         return self._obs(obs), reward, terminated, truncated, info
+
+
+def share_normalization(envs: list[gym.Env]) -> None:
+    """One set of running statistics for all ``envs``, as Baselines' ``VecNormalize``
+    keeps one for its vector of environments (each keeps its own running return)."""
+    norms = [_find(env, BaselinesNormalize) for env in envs]
+    if not norms or norms[0] is None:
+        return
+    for norm in norms[1:]:
+        norm.obs_rms, norm.ret_rms = norms[0].obs_rms, norms[0].ret_rms
+
+
+def frozen_normalization_view(env: gym.Env, source: gym.Env) -> None:
+    """Make ``env`` normalise observations with ``source``'s statistics, without updating
+    them: an evaluation environment reads the training run's normalisation."""
+    norm, src = _find(env, BaselinesNormalize), _find(source, BaselinesNormalize)
+    if norm is None or src is None:
+        return
+    norm.update = False
+    norm.obs_rms = src.obs_rms
 
 
 class _SignReward(gym.RewardWrapper):
@@ -156,11 +188,17 @@ def make_gym_env(spec: EnvSpec, seed: int) -> gym.Env:
     else:
         env = gym.make(spec.id, disable_env_checker=True)
         env = RawReturn(env)
-        if isinstance(env.action_space, gym.spaces.Box):
+        if isinstance(env.action_space, gym.spaces.Box) and spec.clip_action:
             # the policy is an unbounded Gaussian, as in Baselines: the env sees it clipped
             env = gym.wrappers.ClipAction(env)
         if spec.obs_norm or spec.reward_norm:
-            env = BaselinesNormalize(env, spec.obs_norm, spec.reward_norm, spec.clip)
+            env = BaselinesNormalize(
+                env,
+                spec.obs_norm,
+                spec.reward_norm,
+                spec.clip,
+                reset_return_at_done=spec.reset_return_at_done,
+            )
     env.action_space.seed(seed)
     env.observation_space.seed(seed)
     return env

@@ -519,10 +519,10 @@ def gaussian_delta_from_epsilon(
 
     * ``rule="consistent"``, for the paper's ``KL(old || new)`` (methods ``"exact"`` and
       ``"isotropic"``, which agree at the mode):
-      :math:`\delta = -\log r + \frac d2 (r^{2/d} - 1)`;
+      :math:`\\delta = -\\log r + \\frac d2 (r^{2/d} - 1)`;
     * ``rule="reference"``, the released code's ``cliprange2delta`` for its reverse
       ``KL(new || old)`` (method ``"reference"``):
-      :math:`L = -2\log(r)/d,\ \delta = \frac d2 (-L + e^L - 1)`. With the upper side
+      :math:`L = -2\\log(r)/d,\\ \\delta = \\frac d2 (-L + e^L - 1)`. With the upper side
       (the code's ``adjusttype='base_clip_upper'``) it gives exactly ``u(0) = 1 + eps``
       under ``method="reference"`` (and ``l(0)`` about 0.84 at eps = 0.2); eps = 0.2:
       0.010645 (d = 3), 0.005430 (d = 6), 0.001941 (d = 17).
@@ -530,7 +530,7 @@ def gaussian_delta_from_epsilon(
     This is the continuous-action counterpart of the discrete rule of Section 5.2.
 
     Args:
-        clip_epsilon: PPO's :math:`\epsilon` in (0, 1).
+        clip_epsilon: PPO's :math:`\\epsilon` in (0, 1).
         action_dim: the action dimension ``d >= 1``.
         side: ``"upper"`` (default) or ``"lower"``.
         rule: ``"consistent"`` (default) or ``"reference"``.

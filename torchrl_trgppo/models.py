@@ -59,6 +59,7 @@ def build_actor_critic(
     action_space,
     hidden: list[int] = (64, 64),
     atari: bool = False,
+    log_std_init: float = 0.0,
 ):
     """The policy (a ``ProbabilisticActor``) and the value network (a ``ValueOperator``).
 
@@ -67,6 +68,8 @@ def build_actor_critic(
         action_space: the gymnasium action space (``Box`` or ``Discrete``).
         hidden: hidden widths of the MLPs.
         atari: use the shared Nature CNN trunk.
+        log_std_init: the Gaussian policy's initial log-std (the paper's code: 0, and
+            -1.34 on HalfCheetah for every algorithm).
 
     Returns:
         ``(actor, critic)``. The actor reads ``"observation"`` and writes ``"loc"`` and
@@ -93,7 +96,12 @@ def build_actor_critic(
         )
     else:
         module = TensorDictModule(
-            nn.Sequential(policy_net, AddStateIndependentNormalScale(n_out, scale_lb=1e-6)),
+            nn.Sequential(
+                policy_net,
+                AddStateIndependentNormalScale(
+                    n_out, scale_lb=1e-6, init_value=float(log_std_init)
+                ),
+            ),
             ["observation"],
             ["loc", "scale"],
         )

@@ -13,6 +13,14 @@ Definitions (the paper leaves both open):
   iteration, and the boundary row counts with its fraction.
 * **timesteps to threshold**: the first frame count at which the mean return of the
   last 100 episodes (Baselines' ``eprewmean``) reaches the threshold; empty if never.
+
+Beside these per-seed statistics, :func:`paper_style_metrics` computes Table 1 the way the
+paper most likely did (an inference: no code for it was released, see
+``../shared/design/reference-code.md``): from the deterministic evaluation episode after
+every update (``eval_return``), averaged over the seeds into one curve per iteration;
+**timesteps to threshold** is the frame count of the first iteration at which that mean
+curve reaches the threshold, **average return** the mean of that curve over the last 40%
+of the iterations.
 """
 
 from __future__ import annotations
@@ -21,6 +29,7 @@ import argparse
 import csv
 import json
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +38,7 @@ __all__ = [
     "THRESHOLDS",
     "avg_return_last",
     "iqm_with_ci",
+    "paper_style_metrics",
     "plot_learning_curve",
     "read_metrics",
     "summarize_metrics",
@@ -92,6 +102,53 @@ def timesteps_to_threshold(metrics: dict[str, np.ndarray], threshold: float | No
     return int(metrics["frames"][hit[0]]) if len(hit) else None
 
 
+def last_share_mean(values: np.ndarray, share: float = 0.4) -> float:
+    """Mean of the last ``share`` of a per-iteration curve (NaN entries skipped)."""
+    values = np.asarray(values, dtype=float)
+    n = len(values)
+    k = max(1, round(share * n)) if n else 0
+    tail = values[n - k :]
+    tail = tail[np.isfinite(tail)]
+    return float(tail.mean()) if len(tail) else math.nan
+
+
+def paper_style_metrics(curves, frames, threshold=None, share: float = 0.4) -> dict:
+    """Table 1 as the paper most likely computed it (an inference, see the module doc).
+
+    Args:
+        curves: one per-iteration ``eval_return`` curve per seed (cut to the shortest).
+        frames: the frame count of each iteration (of the shortest curve or longer).
+        threshold: the task's return threshold, or None.
+        share: the final share of training averaged (the paper's 40%).
+
+    Returns:
+        ``{"timesteps_to_threshold": frames or None, "avg_return_last40": float,
+        "seeds": int}`` of the seed-averaged curve.
+
+    Example:
+        >>> import numpy as np
+        >>> curves = [np.array([0.0, 2.0, 4.0, 6.0, 8.0]), np.array([0.0, 0.0, 4.0, 6.0, 10.0])]
+        >>> paper_style_metrics(curves, np.arange(1, 6) * 100, threshold=4.0)
+        {'timesteps_to_threshold': 300, 'avg_return_last40': 7.5, 'seeds': 2}
+    """
+    curves = [np.asarray(c, dtype=float) for c in curves if len(c)]
+    if not curves:
+        return {"timesteps_to_threshold": None, "avg_return_last40": math.nan, "seeds": 0}
+    n = min(len(c) for c in curves)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN iteration stays NaN
+        mean = np.nanmean(np.stack([c[:n] for c in curves]), axis=0)
+    hit = None
+    if threshold is not None:
+        idx = np.nonzero(mean >= threshold)[0]
+        hit = int(np.asarray(frames)[idx[0]]) if len(idx) else None
+    return {
+        "timesteps_to_threshold": hit,
+        "avg_return_last40": last_share_mean(mean, share),
+        "seeds": len(curves),
+    }
+
+
 def summarize_metrics(path: str | Path, total_frames: int | None = None, threshold=None) -> dict:
     """The ``summary.json`` fields of one run."""
     m = read_metrics(path)
@@ -109,6 +166,9 @@ def summarize_metrics(path: str | Path, total_frames: int | None = None, thresho
         "threshold": threshold,
         "timesteps_to_threshold": timesteps_to_threshold(m, threshold),
         "max_kl_mean": float(np.nanmean(m["kl_max"])),
+        "eval_return_last40": last_share_mean(m["eval_return"], 0.4)
+        if "eval_return" in m
+        else math.nan,
     }
 
 
@@ -164,6 +224,9 @@ PAPER_TABLE = {
 }
 
 
+PROTOCOLS = ("modern", "paper")
+
+
 def _run_identity(run_dir: Path) -> dict | None:
     summary = run_dir / "summary.json"
     if (run_dir / ".hydra").is_dir() and not summary.is_file():
@@ -173,14 +236,17 @@ def _run_identity(run_dir: Path) -> dict | None:
         if not s.get("complete", True):
             return None
         return {"env": s["env"], "algo": s["algo"], "seed": int(s["seed"]),
+                "protocol": s.get("protocol", "modern"),
                 "total_frames": s.get("total_frames")}  # fmt: skip
-    # a committed results tree: <env>/<algo>/seed<k>/metrics.csv
+    # a committed results tree: [<protocol>/]<env>/<algo>/seed<k>/metrics.csv
     try:
         seed = int(run_dir.name.removeprefix("seed"))
     except ValueError:
         return None
+    above = run_dir.parent.parent.parent.name
+    protocol = above if above in PROTOCOLS else "modern"
     return {"env": run_dir.parent.parent.name, "algo": run_dir.parent.name, "seed": seed,
-            "total_frames": None}  # fmt: skip
+            "protocol": protocol, "total_frames": None}  # fmt: skip
 
 
 def find_runs(root: str | Path) -> list[dict]:
@@ -206,44 +272,80 @@ def _fmt(values, scale=1.0, digits=1):
     return f"{np.mean(vals):.{digits}f} ± {np.std(vals):.{digits}f}"
 
 
+def _cells(runs: list[dict]):
+    """(protocol, env, algo) cells in a stable order, with their runs."""
+    keys = sorted({(r.get("protocol", "modern"), r["env"], r["algo"]) for r in runs})
+    for key in keys:
+        yield key, [r for r in runs if (r.get("protocol", "modern"), r["env"], r["algo"]) == key]
+
+
 def write_table(runs: list[dict], out: Path) -> str:
-    """The paper's Table 1 in its own format, with IQMs and our seed counts."""
-    envs = sorted({r["env"] for r in runs})
-    algos = sorted({r["algo"] for r in runs})
+    """The paper's Table 1 in its own format, twice: per-seed statistics and paper-style."""
     lines = [
-        "| task | algo | seeds | timesteps to threshold (x1000) | runs reaching it "
+        "Per seed (each run's own training episodes, then over seeds):",
+        "",
+        "| protocol | task | algo | seeds | timesteps to threshold (x1000) | runs reaching it "
         "| avg return, last 40% | IQM [95% CI] | paper (timesteps / return) |",
-        "|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-    for env in envs:
-        for algo in algos:
-            rs = [r for r in runs if r["env"] == env and r["algo"] == algo]
-            if not rs:
-                continue
-            tt = [r["timesteps_to_threshold"] for r in rs]
-            reached = [t for t in tt if t is not None]
-            ret = [r["avg_return_last40"] for r in rs]
-            iqm, lo, hi = iqm_with_ci(ret)
-            paper = PAPER_TABLE.get(env, {}).get(algo)
-            paper_s = f"{paper[0]} / {paper[1]}" if paper else ""
-            lines.append(
-                f"| {env} | {algo} | {len(rs)} | {_fmt(reached, 1000, 0)} | "
-                f"{len(reached)}/{len(rs)} | {_fmt(ret)} | {iqm:.1f} [{lo:.1f}, {hi:.1f}] | "
-                f"{paper_s} |"
+    paper_style = [
+        "Paper-style (an inference of how Table 1 was computed: the deterministic evaluation "
+        "episode after each update, averaged over seeds into one curve; first iteration at "
+        "the threshold, mean over the last 40% of iterations):",
+        "",
+        "| protocol | task | algo | seeds | timesteps to threshold (x1000) "
+        "| avg eval return, last 40% | paper (timesteps / return) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (protocol, env, algo), rs in _cells(runs):
+        tt = [r["timesteps_to_threshold"] for r in rs]
+        reached = [t for t in tt if t is not None]
+        ret = [r["avg_return_last40"] for r in rs]
+        iqm, lo, hi = iqm_with_ci(ret)
+        paper = PAPER_TABLE.get(env, {}).get(_paper_column(algo))
+        paper_s = f"{paper[0]} / {paper[1]}" if paper else ""
+        lines.append(
+            f"| {protocol} | {env} | {algo} | {len(rs)} | {_fmt(reached, 1000, 0)} | "
+            f"{len(reached)}/{len(rs)} | {_fmt(ret)} | {iqm:.1f} [{lo:.1f}, {hi:.1f}] | "
+            f"{paper_s} |"
+        )
+        curves = [r["metrics"]["eval_return"] for r in rs if "eval_return" in r["metrics"]]
+        if curves and any(np.isfinite(c).any() for c in curves):
+            n = min(len(c) for c in curves)
+            frames = rs[0]["metrics"]["frames"][:n]
+            ps = paper_style_metrics(curves, frames, THRESHOLDS.get(env))
+            t = ps["timesteps_to_threshold"]
+            t_s = f"{t / 1000:.0f}" if t is not None else "never"
+            paper_style.append(
+                f"| {protocol} | {env} | {algo} | {ps['seeds']} | {t_s} | "
+                f"{ps['avg_return_last40']:.1f} | {paper_s} |"
             )
     text = "\n".join(lines) + "\n"
+    if len(paper_style) > 4:
+        text += "\n" + "\n".join(paper_style) + "\n"
     (out / "table.md").write_text(text)
     return text
 
 
+def _paper_column(algo: str) -> str | None:
+    # which of the paper's columns an algorithm is compared with
+    if algo.startswith("trgppo"):
+        return "trgppo"
+    if algo == "ppo":
+        return "ppo"
+    return None
+
+
 def write_summary_csv(runs: list[dict], out: Path) -> None:
-    fields = ["env", "algo", "seed", "frames", "avg_return_last40", "timesteps_to_threshold",
-              "final_return_mean100", "max_kl_mean", "wall_time_s", "fps"]  # fmt: skip
+    fields = ["protocol", "env", "algo", "seed", "frames", "avg_return_last40",
+              "timesteps_to_threshold", "final_return_mean100", "eval_return_last40",
+              "max_kl_mean", "wall_time_s", "fps"]  # fmt: skip
     with (out / "summary.csv").open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
         w.writeheader()
-        for r in sorted(runs, key=lambda r: (r["env"], r["algo"], r["seed"])):
-            w.writerow({k: r.get(k) for k in fields})
+        key = lambda r: (r.get("protocol", "modern"), r["env"], r["algo"], r["seed"])  # noqa: E731
+        for r in sorted(runs, key=key):
+            w.writerow({k: r.get(k, "modern" if k == "protocol" else None) for k in fields})
 
 
 def plot_figures(runs: list[dict], out: Path) -> list[Path]:
@@ -255,30 +357,39 @@ def plot_figures(runs: list[dict], out: Path) -> list[Path]:
 
     panels = [
         ("return_mean100", "episode return (mean of 100)", "returns.png"),
+        ("eval_return", "evaluation return (mode, after each update)", "eval_returns.png"),
         ("entropy", "policy entropy", "entropy.png"),
         ("clip_upper_mean", "upper clipping range, batch mean", "clip_upper_mean.png"),
         ("clip_upper_max", "upper clipping range, batch max", "clip_upper_max.png"),
         ("kl_max", "max KL(pi_old || pi) over states", "kl_max.png"),
     ]
     envs = sorted({r["env"] for r in runs})
+    several = len({r.get("protocol", "modern") for r in runs}) > 1
     written = []
     for key, label, name in panels:
+        if not any(key in r["metrics"] for r in runs):
+            continue
         fig, axes = plt.subplots(1, len(envs), figsize=(4 * len(envs), 3.2), dpi=110, squeeze=False)
         for ax, env in zip(axes[0], envs):
-            for algo in sorted({r["algo"] for r in runs if r["env"] == env}):
-                rs = [r for r in runs if r["env"] == env and r["algo"] == algo]
+            for (protocol, _, algo), rs in _cells([r for r in runs if r["env"] == env]):
+                rs = [r for r in rs if key in r["metrics"]]
+                if not rs:
+                    continue
                 n = min(len(r["metrics"]["frames"]) for r in rs)
                 x = rs[0]["metrics"]["frames"][:n]
                 y = np.stack([r["metrics"][key][:n] for r in rs])
-                mean, std = np.nanmean(y, 0), np.nanstd(y, 0)
-                ax.plot(x, mean, lw=1.3, label=f"{algo} ({len(rs)})")
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    mean, std = np.nanmean(y, 0), np.nanstd(y, 0)
+                tag = f"{algo} [{protocol}]" if several else algo
+                ax.plot(x, mean, lw=1.3, label=f"{tag} ({len(rs)})")
                 ax.fill_between(x, mean - std, mean + std, alpha=0.2)
             if key == "kl_max":
                 ax.set_yscale("log")
             ax.set_title(env, fontsize=9)
             ax.set_xlabel("frames")
+            ax.legend(fontsize=7)  # on every panel: each task may hold other algorithms
         axes[0][0].set_ylabel(label)
-        axes[0][-1].legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(out / name)
         plt.close(fig)
@@ -350,7 +461,9 @@ def report(runs_dir, out_dir, copy_metrics: bool = False) -> list[dict]:
         raise SystemExit(f"no runs (metrics.csv) found below {runs_dir}")
     if copy_metrics:
         for r in runs:
-            dest = out / r["env"] / r["algo"] / f"seed{r['seed']}" / "metrics.csv"
+            # modern runs where they always were; other protocols in a folder of their own
+            base = out if r.get("protocol", "modern") == "modern" else out / r["protocol"]
+            dest = base / r["env"] / r["algo"] / f"seed{r['seed']}" / "metrics.csv"
             if dest.resolve() != Path(r["path"]).resolve():
                 dest.parent.mkdir(parents=True, exist_ok=True)
                 dest.write_bytes(Path(r["path"]).read_bytes())

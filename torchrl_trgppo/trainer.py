@@ -28,7 +28,15 @@ from torchrl.objectives.value import GAE
 
 from torchrl_trgppo.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_trgppo.collector import GymCollector, TorchRLCollector
-from torchrl_trgppo.envs import EnvSpec, load_normalization_state, make_gym_env, normalization_state
+from torchrl_trgppo.envs import (
+    EnvSpec,
+    load_normalization_state,
+    make_gym_env,
+    normalization_state,
+    share_normalization,
+)
+from torchrl_trgppo.evaluate import Evaluator
+from torchrl_trgppo.kl2clip import DELTA_SIDES, GAUSSIAN_METHODS
 from torchrl_trgppo.loss import TRGClipPPOLoss, policy_kl
 from torchrl_trgppo.models import build_actor_critic
 from torchrl_trgppo.modules import KLToClip, old_distribution
@@ -42,6 +50,7 @@ METRIC_FIELDS = [
     "episode_return",
     "return_mean100",
     "episodes",
+    "eval_return",
     "entropy",
     "kl_mean",
     "kl_max",
@@ -63,6 +72,10 @@ METRIC_FIELDS = [
 ]
 ALGO_LOSSES = ("trgppo", "ppo", "kl_penalty")
 COLLECTORS = ("fast", "torchrl", "multisync")
+ADVANTAGE_NORMALIZATIONS = ("minibatch", "batch")
+DISCRETE_VARIANTS = ("text", "released_atari")
+# the released code's Atari runs (run.py:158-160)
+RELEASED_ATARI_DELTA = 0.001
 
 
 class ConfigError(ValueError):
@@ -109,8 +122,31 @@ def validate_config(cfg, run_dir: Path) -> None:
         delta = algo.delta
         if not (delta == "auto" or (isinstance(delta, (int, float)) and 0 < delta < math.inf)):
             raise ConfigError(f"algo.delta must be a positive number or 'auto', got {delta!r}.")
-        if algo.method not in ("exact", "isotropic"):
-            raise ConfigError(f"algo.method must be 'exact' or 'isotropic', got {algo.method!r}.")
+        if algo.method not in GAUSSIAN_METHODS:
+            raise ConfigError(
+                f"algo.method must be one of {GAUSSIAN_METHODS}, got {algo.method!r}."
+            )
+        side = algo.get("delta_side", "upper")
+        if side not in DELTA_SIDES:
+            raise ConfigError(f"algo.delta_side must be one of {DELTA_SIDES}, got {side!r}.")
+        variant = algo.get("discrete_variant", "text")
+        if variant not in DISCRETE_VARIANTS:
+            raise ConfigError(
+                f"algo.discrete_variant must be one of {DISCRETE_VARIANTS}, got {variant!r}."
+            )
+        truncate = algo.get("truncate", None)
+        if truncate is not None and not isinstance(truncate, bool):
+            raise ConfigError(f"algo.truncate must be true, false or null, got {truncate!r}.")
+    norm = ppo.get("advantage_normalization", "minibatch")
+    if norm not in ADVANTAGE_NORMALIZATIONS:
+        raise ConfigError(
+            f"ppo.advantage_normalization must be one of {ADVANTAGE_NORMALIZATIONS}, got {norm!r}."
+        )
+    ev = cfg.get("eval", None)
+    if ev is not None and (int(ev.every) < 0 or int(ev.episodes) <= 0):
+        raise ConfigError(
+            f"eval.every must be >= 0 and eval.episodes positive, got {ev.every} and {ev.episodes}."
+        )
     if cfg.collector.kind not in COLLECTORS:
         raise ConfigError(
             f"collector.kind must be one of {COLLECTORS}, got {cfg.collector.kind!r}."
@@ -121,6 +157,11 @@ def validate_config(cfg, run_dir: Path) -> None:
             "normalisation statistics live in the worker processes and are not checkpointed; "
             "use collector.kind=fast or torchrl for resumable runs."
         )
+    if ev is not None and int(ev.every) > 0 and cfg.collector.kind == "multisync":
+        raise ConfigError(
+            "eval.every > 0 reads the training environments' observation statistics, which "
+            "collector.kind=multisync keeps in its worker processes: set eval.every=0."
+        )
     if int(cfg.checkpoint_every) <= 0:
         raise ConfigError(f"checkpoint_every must be positive, got {cfg.checkpoint_every}.")
     if cfg.env.kind not in ("mujoco", "classic", "atari"):
@@ -130,6 +171,41 @@ def validate_config(cfg, run_dir: Path) -> None:
             f"resume=true but the run directory {run_dir} holds no {CHECKPOINT}; start a new "
             f"run without resume, or point hydra.run.dir at the run to continue."
         )
+
+
+_MODERN = {
+    "name": "modern",
+    "clip_action": True,
+    "reset_return_at_done": True,
+    "time_limit_terminal": False,
+    "log_std_init": 0.0,
+}
+
+
+def _protocol(cfg) -> dict:
+    """The protocol settings (``configs/protocol``); a config without them is modern."""
+    out = dict(_MODERN)
+    if cfg.get("protocol", None) is not None:
+        out.update({k: cfg.protocol[k] for k in cfg.protocol})
+    return out
+
+
+def _bounds_settings(algo, discrete: bool) -> dict:
+    """KLToClip's and TRGClipPPOLoss's bound settings from ``algo`` for this policy."""
+    out = {
+        "delta": algo.delta,
+        "method": algo.method,
+        "delta_side": algo.get("delta_side", "upper"),
+        "truncate": algo.get("truncate", None),
+        "anneal": False,
+    }
+    if discrete:
+        if algo.get("discrete_variant", "text") == "released_atari":
+            delta = RELEASED_ATARI_DELTA if out["delta"] == "auto" else out["delta"]
+            out.update(delta=delta, truncate=False, anneal=True)
+        elif out["truncate"] is None:
+            out["truncate"] = True  # the paper's text; `method` is for Gaussians only
+    return out
 
 
 def _set_seed(seed: int) -> None:
@@ -156,12 +232,16 @@ class Trainer:
         torch.set_num_threads(int(cfg.threads))
         _set_seed(int(cfg.seed))
         ppo, algo = cfg.ppo, cfg.algo
+        protocol = _protocol(cfg)
+        self.protocol = protocol
         self.spec = EnvSpec(
             id=cfg.env.id,
             kind=cfg.env.kind,
             threshold=cfg.env.threshold,
             obs_norm=bool(cfg.env.obs_norm),
             reward_norm=bool(cfg.env.reward_norm),
+            clip_action=bool(protocol["clip_action"]),
+            reset_return_at_done=bool(protocol["reset_return_at_done"]),
         )
         self.total_frames = int(cfg.total_frames)
         self.stop_at = int(cfg.stop_at_frames) if cfg.stop_at_frames is not None else None
@@ -173,9 +253,26 @@ class Trainer:
             probe.action_space,
             hidden=list(ppo.hidden),
             atari=self.spec.kind == "atari",
+            log_std_init=float(protocol["log_std_init"]),
         )
+        discrete = not hasattr(probe.action_space, "low")
         probe.close()
         self.collector = self._make_collector()
+        share_normalization(self.collector.envs)
+        ev = cfg.get("eval", None)
+        self.eval_every = int(ev.every) if ev is not None else 0
+        self.evaluator = None
+        if self.eval_every > 0:
+            self.evaluator = Evaluator(
+                self.spec,
+                self.actor,
+                self.collector.envs[0],
+                seed=int(cfg.seed) + 10_000,
+                episodes=int(ev.episodes),
+            )
+        self.batch_advantage_norm = bool(ppo.normalize_advantage) and (
+            ppo.get("advantage_normalization", "minibatch") == "batch"
+        )
         self.gae = GAE(
             gamma=float(ppo.gamma),
             lmbda=float(ppo.gae_lambda),
@@ -187,10 +284,11 @@ class Trainer:
             "entropy_coeff": float(algo.entropy_coeff),
             "critic_coeff": float(ppo.critic_coeff),
             "loss_critic_type": "l2",
-            "normalize_advantage": bool(ppo.normalize_advantage),
+            "normalize_advantage": bool(ppo.normalize_advantage) and not self.batch_advantage_norm,
             "functional": False,
         }
         self.kl_to_clip = None
+        self.anneal_bounds = False
         eps = float(algo.clip_epsilon)
         if algo.loss == "kl_penalty":
             self.loss = KLPENPPOLoss(
@@ -199,19 +297,18 @@ class Trainer:
         else:
             clip_value = eps if bool(ppo.clip_value) else None
             if algo.loss == "trgppo":
+                bounds = _bounds_settings(algo, discrete)
+                self.anneal_bounds = bounds.pop("anneal")
                 self.loss = TRGClipPPOLoss(
                     self.actor,
                     self.critic,
-                    delta=algo.delta,
                     clip_epsilon=eps,
-                    method=algo.method,
                     clip_value=clip_value,
                     log_statistics=False,  # _policy_stats computes them once per batch
+                    **bounds,
                     **common,
                 )
-                self.kl_to_clip = KLToClip(
-                    self.actor, delta=algo.delta, clip_epsilon=eps, method=algo.method
-                )
+                self.kl_to_clip = KLToClip(self.actor, clip_epsilon=eps, **bounds)
             else:
                 self.loss = ClipPPOLoss(
                     self.actor, self.critic, clip_epsilon=eps, clip_value=clip_value, **common
@@ -396,10 +493,17 @@ class Trainer:
                     group["lr"] = lr
                 batch = next(iterator)
                 t1 = time.perf_counter()
+                if self.protocol["time_limit_terminal"]:
+                    batch.set(("next", "terminated"), batch.get(("next", "done")).clone())
                 with torch.no_grad():
                     self.gae(batch)
                     if self.kl_to_clip is not None:
+                        if self.anneal_bounds:
+                            self.kl_to_clip.anneal_factor = 1.0 - self.frames / self.total_frames
                         self.kl_to_clip(batch)
+                    if self.batch_advantage_norm:
+                        adv = batch.get("advantage")
+                        batch.set("advantage", (adv - adv.mean()) / (adv.std() + 1e-8))
                 data = batch.reshape(-1)
                 old_dist = old_distribution(self.actor, data)
                 t2 = time.perf_counter()
@@ -412,6 +516,9 @@ class Trainer:
                 self.recent_returns.extend(finished)
                 self.frames += data.numel()
                 self.iteration += 1
+                eval_return = math.nan
+                if self.evaluator is not None and self.iteration % self.eval_every == 0:
+                    eval_return = self.evaluator(self.iteration)
                 dt = time.perf_counter() - t0
                 self.wall_time = wall_at_start + time.perf_counter() - start
                 row = {
@@ -422,6 +529,7 @@ class Trainer:
                     if self.recent_returns
                     else math.nan,
                     "episodes": len(finished),
+                    "eval_return": eval_return,
                     **stats,
                     **losses,
                     "lr": lr,
@@ -450,6 +558,8 @@ class Trainer:
             bar.close()
             f.close()
             self.collector.shutdown()
+            if self.evaluator is not None:
+                self.evaluator.close()
         return self.finish()
 
     def finish(self) -> dict:
@@ -464,6 +574,7 @@ class Trainer:
         summary.update(
             env=self.cfg.env.name,
             algo=self.cfg.algo.name,
+            protocol=self.protocol["name"],
             seed=int(self.cfg.seed),
             total_frames=self.total_frames,
             complete=self.frames >= self.total_frames,

@@ -20,3 +20,5 @@ ppo:
   epochs: 4
   minibatch_size: 256
   lr: 2.5e-4
+eval:
+  every: 0  # an Atari episode of the mode can last 27k steps: off by default
