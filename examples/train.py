@@ -6,7 +6,7 @@
     python examples/train.py total_frames=200000 resume=true            # ... and carry on
     python examples/train.py -m hydra/launcher=cores env=hopper,walker2d algo=ppo,trgppo seed=0,1,2
 
-Each run writes to ``runs/<env>/<algo>/seed<k>`` (``hydra.run.dir`` to change it):
+Each run writes to ``runs/<protocol>/<env>/<algo>/seed<k>`` (``hydra.run.dir`` to change it):
 ``metrics.csv``, ``summary.json``, ``learning_curve.png`` and ``checkpoint.pt``.
 """
 

@@ -50,6 +50,10 @@ def main(out: Path) -> None:
         axes[1].plot(a, low.exp(), c=c, ls=":", label=f"exact l, d={d}")
         if d > 1:
             axes[1].plot(a, iso_high.exp(), c=c, ls="--", label=f"isotropic u, d={d}")
+            ref = gaussian_delta_from_epsilon(EPS, d, rule="reference")
+            ref_low, ref_high = gaussian_log_bounds(z, ref, "reference")  # untruncated
+            axes[1].plot(a, ref_high.exp(), c="C3", ls="-.", label=f"released code u, d={d}")
+            axes[1].plot(a, ref_low.exp(), c="C3", ls=":", label=f"released code l, d={d}")
     axes[1].axhline(1 + EPS, c="gray", lw=0.8)
     axes[1].axhline(1 - EPS, c="gray", lw=0.8, label="PPO")
     axes[1].plot(a, torch.distributions.Normal(0, 1).log_prob(a).exp() * 2, c="k", lw=0.8,

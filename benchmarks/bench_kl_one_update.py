@@ -1,0 +1,124 @@
+"""How far one update moves the policy: maximal KL of each algorithm from one PPO checkpoint.
+
+The paper claims that TRGPPO keeps PPO's maximal per-state KL. This measures it where it
+can be isolated: from a saved PPO training run, collect one batch (the same batch for
+every algorithm: same checkpoint, same environment seeds, same torch RNG), then run ONE
+update (the run's epochs x minibatches, Adam state from the checkpoint) with each of
+
+* ``ppo``, ``trgppo_paper`` (the released code's bounds and delta rule, untruncated),
+* ``trgppo_isotropic`` and ``trgppo`` (exact), each with delta matched on the upper side
+  (the default) and on the lower side,
+
+and report, over the batch's states, ``max KL(pi_old || pi_new)`` divided by PPO's, the
+mean upper clipping range and the share of samples whose range is wider than PPO's.
+Repeated over ``--repeats`` batches (collection seeds); mean and spread are printed.
+
+    python benchmarks/bench_kl_one_update.py RUN_DIR [RUN_DIR ...] [--repeats 5]
+
+A RUN_DIR is a finished run of ``examples/train.py algo=ppo`` (its ``.hydra/config.yaml``
+and ``checkpoint.pt``); the run directory is only read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+
+from torchrl_trgppo.checkpoint import load_checkpoint
+from torchrl_trgppo.envs import load_normalization_state
+from torchrl_trgppo.modules import old_distribution
+from torchrl_trgppo.trainer import Trainer
+
+ROOT = Path(__file__).resolve().parents[1]
+VARIANTS = [
+    ("ppo", "ppo", {}),
+    ("trgppo_paper", "trgppo_paper", {}),
+    ("trgppo_isotropic (upper)", "trgppo_isotropic", {"delta_side": "upper"}),
+    ("trgppo_isotropic (lower)", "trgppo_isotropic", {"delta_side": "lower"}),
+    ("trgppo (upper)", "trgppo", {"delta_side": "upper"}),
+    ("trgppo (lower)", "trgppo", {"delta_side": "lower"}),
+]
+
+
+def one_update(run_dir: Path, algo: str, extra: dict, seed: int) -> dict[str, float]:
+    cfg = OmegaConf.load(run_dir / ".hydra" / "config.yaml")
+    cfg.algo = OmegaConf.merge(OmegaConf.load(ROOT / "configs" / "algo" / f"{algo}.yaml"), extra)
+    cfg.resume, cfg.progress, cfg.eval.every = False, False, 0
+    state = load_checkpoint(run_dir / "checkpoint.pt")
+    with tempfile.TemporaryDirectory() as tmp:
+        trainer = Trainer(cfg, tmp)
+        # PPO's parameters into whichever loss: the actor's and critic's entries only
+        own = trainer.loss.state_dict()
+        own.update({k: v for k, v in state["loss"].items() if k in own and "network" in k})
+        trainer.loss.load_state_dict(own)
+        trainer.optim.load_state_dict(state["optimizer"])
+        for env, norm in zip(trainer.collector.envs, state["normalization"]):
+            load_normalization_state(env, norm)
+        lr = float(cfg.ppo.lr)
+        if bool(cfg.ppo.anneal_lr):
+            lr *= 1.0 - int(state["frames"]) / int(cfg.total_frames)
+        for group in trainer.optim.param_groups:
+            group["lr"] = lr
+        trainer.collector.set_seed(seed)
+        torch.manual_seed(seed)
+        batch = next(iter(trainer.collector))
+        if trainer.protocol["time_limit_terminal"]:
+            batch.set(("next", "terminated"), batch.get(("next", "done")).clone())
+        with torch.no_grad():
+            trainer.gae(batch)
+            if trainer.kl_to_clip is not None:
+                trainer.kl_to_clip(batch)
+            if trainer.batch_advantage_norm:
+                adv = batch.get("advantage")
+                batch.set("advantage", (adv - adv.mean()) / (adv.std() + 1e-8))
+        data = batch.reshape(-1)
+        old = old_distribution(trainer.actor, data)
+        torch.manual_seed(seed + 1)  # the same minibatch permutations for every algorithm
+        trainer._update(data)
+        stats = trainer._policy_stats(data, old)
+        trainer.collector.shutdown()
+    return stats
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("runs", nargs="+", type=Path, help="finished PPO run directories")
+    parser.add_argument("--repeats", type=int, default=5, help="batches (collection seeds)")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    for run_dir in args.runs:
+        cfg = OmegaConf.load(run_dir / ".hydra" / "config.yaml")
+        frames = int(load_checkpoint(run_dir / "checkpoint.pt")["frames"])
+        print(
+            f"\n## {cfg.env.id}, protocol={cfg.protocol.name}, PPO checkpoint at {frames} "
+            f"frames ({run_dir}), {args.repeats} batches"
+        )
+        results = {name: [] for name, _, _ in VARIANTS}
+        for r in range(args.repeats):
+            for name, algo, extra in VARIANTS:
+                results[name].append(one_update(run_dir, algo, extra, seed=100 + r))
+        ppo_kl = np.array([s["kl_max"] for s in results["ppo"]])
+        print(
+            "\n| algorithm | max KL / PPO's (mean, min-max over batches) | max KL "
+            "| mean u | mean l | wider than PPO |"
+        )
+        print("|---|---|---|---|---|---|")
+        for name, _, _ in VARIANTS:
+            kl = np.array([s["kl_max"] for s in results[name]])
+            ratio = kl / ppo_kl
+            u = np.mean([s["clip_upper_mean"] for s in results[name]])
+            low = np.mean([s["clip_lower_mean"] for s in results[name]])
+            wider = np.mean([s["clip_wider_fraction"] for s in results[name]])
+            print(
+                f"| {name} | {ratio.mean():.2f} ({ratio.min():.2f}-{ratio.max():.2f}) | "
+                f"{kl.mean():.4f} | {u:.3f} | {low:.3f} | {wider:.2f} |"
+            )
+
+
+if __name__ == "__main__":
+    main()
