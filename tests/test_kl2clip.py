@@ -222,16 +222,28 @@ def test_gaussian_kl_at_bounds_equals_delta():
 
 @pytest.mark.parametrize("delta", [1e-4, 0.05, 0.3])
 def test_newton_converges_within_budget(delta, monkeypatch):
-    """The solvers' fixed steps are more than enough: 2 fewer give the same answer."""
+    """The solvers' fixed steps are enough: fewer give the same answer (Gaussian: one
+    fewer to 1e-6, the scipy tests' tolerance; the others: two fewer to 1e-9)."""
     rng = np.random.default_rng(2)
     z = torch.tensor(rng.normal(size=(512, 6)) * rng.uniform(0, 10, size=(512, 1)))
     lp = torch.tensor(PS, dtype=torch.float64).log()
-    full = (*gaussian_log_bounds(z, delta), *discrete_log_bounds(lp, delta))
-    monkeypatch.setattr(kl2clip, "_GAUSSIAN_NEWTON_STEPS", kl2clip._GAUSSIAN_NEWTON_STEPS - 2)
+    ref_delta = min(delta, 0.1 * 6)  # method="reference" is defined up to delta/d = 0.18
+
+    def solve():
+        return (
+            *gaussian_log_bounds(z, delta),
+            *gaussian_log_bounds(z, delta, "isotropic"),
+            *gaussian_log_bounds(z, ref_delta, "reference"),
+            *discrete_log_bounds(lp, delta),
+        )
+
+    full = solve()
+    monkeypatch.setattr(kl2clip, "_GAUSSIAN_NEWTON_STEPS", kl2clip._GAUSSIAN_NEWTON_STEPS - 1)
+    monkeypatch.setattr(kl2clip, "_REFERENCE_NEWTON_STEPS", kl2clip._REFERENCE_NEWTON_STEPS - 2)
     monkeypatch.setattr(kl2clip, "_DISCRETE_NEWTON_STEPS", kl2clip._DISCRETE_NEWTON_STEPS - 2)
-    fewer = (*gaussian_log_bounds(z, delta), *discrete_log_bounds(lp, delta))
-    for a, b in zip(full, fewer):
-        torch.testing.assert_close(a, b, rtol=1e-9, atol=0)
+    fewer = solve()
+    for i, (a, b) in enumerate(zip(full, fewer)):
+        torch.testing.assert_close(a, b, rtol=1e-6 if i < 4 else 1e-9, atol=0)
 
 
 def test_gaussian_limits_and_dtypes():
@@ -434,9 +446,38 @@ def test_discrete_delta_rule_never_narrower_than_ppo():
     assert torch.isclose(
         log_high[usable & (adv > 0)].min(), torch.tensor(math.log1p(eps)).double()
     ) or torch.isclose(log_low[adv < 0].max(), torch.tensor(math.log1p(-eps)).double())
-    # degenerate batch: no usable sample gives a tiny delta and PPO's range
-    tiny = discrete_delta_from_epsilon(torch.zeros(4), torch.zeros(4), eps)
-    assert 0 < tiny.item() < 1e-30
+    # degenerate batch: no usable sample gives delta 0, an empty range, and PPO's range
+    zero = discrete_delta_from_epsilon(torch.zeros(4), torch.zeros(4), eps)
+    assert zero.item() == 0.0
+    low, high = truncate_log_bounds(*discrete_log_bounds(torch.full((4,), -0.5), zero), eps)
+    torch.testing.assert_close(high.exp(), torch.full((4,), 1 + eps))
+    torch.testing.assert_close(low.exp(), torch.full((4,), 1 - eps))
+
+
+@pytest.mark.parametrize("method", ["exact", "isotropic", "reference"])
+def test_epsilon_to_zero_collapses_the_range(method):
+    """ClipPPOLoss's annealed eps reaching 0: delta -> 0 and the range -> PPO's [1, 1]."""
+    z = torch.randn(16, 6, dtype=torch.float64)
+    lp = -torch.rand(16, dtype=torch.float64)
+    rule = "reference" if method == "reference" else "consistent"
+    prev = None
+    for eps in (0.2, 1e-2, 1e-4, 1e-6, 0.0):
+        eps_t = torch.tensor(eps, dtype=torch.float64)
+        delta = gaussian_delta_from_epsilon(eps_t, 6, rule=rule)
+        assert isinstance(delta, torch.Tensor) and delta.item() >= 0
+        assert delta.item() == pytest.approx(gaussian_delta_from_epsilon(eps, 6, rule=rule))
+        lo, hi = gaussian_log_bounds(z, delta, method)
+        width = (hi - lo).max().item()
+        assert math.isfinite(width) and (prev is None or width < prev)
+        prev = width
+        d_lo, d_hi = discrete_log_bounds(lp, discrete_delta_from_epsilon(lp, -lp, eps_t))
+        assert torch.isfinite(d_lo).all() and torch.isfinite(d_hi).all()
+    assert prev == 0.0  # eps = 0 exactly: the empty range
+    assert (d_lo == 0).all() and (d_hi == 0).all()
+    # and continuously: at tiny delta the bounds follow their sqrt(delta) asymptote
+    a = gaussian_log_bounds(z, 1e-12, method)[1]
+    b = gaussian_log_bounds(z, 1e-16, method)[1]
+    torch.testing.assert_close(a / 1e-6, b / 1e-8, rtol=1e-4, atol=0)
 
 
 def test_truncation():

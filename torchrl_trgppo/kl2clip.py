@@ -49,14 +49,24 @@ GAUSSIAN_METHODS = ("exact", "isotropic", "reference")
 DELTA_SIDES = ("upper", "lower")
 DELTA_RULES = ("consistent", "reference")
 
-# Newton steps. Both solvers start from a second-order estimate and reach float64
-# round-off in 4 (discrete) and 5 (Gaussian) steps over the tested range; the rest is
-# margin (tests/test_kl2clip.py checks that two fewer steps change nothing).
+# Newton steps. The solvers start from a second-order estimate and reach float64
+# round-off in 4 (discrete), 5 (Gaussian) and 5 (reference, delta/d <= 0.1) steps over
+# the tested range (|z| <= 10, delta <= 0.3). At 64-sample minibatches every step is
+# dispatch cost, so the Gaussian solver keeps no margin: one step fewer still agrees to
+# 2e-7 (tests/test_kl2clip.py checks it, and two fewer for the others).
 _DISCRETE_NEWTON_STEPS = 6
-_GAUSSIAN_NEWTON_STEPS = 7
+_GAUSSIAN_NEWTON_STEPS = 5
+# the reverse-KL family of method="reference" is flatter away from the mode at small rho
+_REFERENCE_NEWTON_STEPS = 7
+# method="reference": along its family KL(new || old) stops increasing for rho < 0.25
+# once delta/d > 0.259 (a second root appears); 7 steps are checked up to 0.18 (4e-15)
+_REFERENCE_MAX_DELTA_PER_DIM = 0.18
 # Whitened distances beyond this are treated as this: no policy samples there and
 # z**4 must stay finite in float32.
 _MAX_ABS_Z = 1e6
+# below this delta the bounds come from their sqrt(delta) asymptote (see _small_delta)
+_MIN_DELTA = 1e-10
+_MIN_DELTA_FLOAT32 = 1e-6
 # log_prob may exceed 0 by rounding (e.g. log_softmax of a near-deterministic policy).
 _LOG_PROB_TOL = 1e-5
 
@@ -76,19 +86,35 @@ def _check_delta(delta, like: torch.Tensor, validate: bool) -> torch.Tensor:
             delta_t = delta.to(device=like.device, dtype=like.dtype)
         else:
             raise ValueError(f"delta must be a real tensor, got dtype {delta.dtype}.")
-        if validate and not bool(torch.isfinite(delta_t).all() & (delta_t > 0).all()):
+        if validate and not bool(torch.isfinite(delta_t).all() & (delta_t >= 0).all()):
             raise ValueError(
-                "delta must be positive and finite everywhere; got a tensor with "
-                "non-positive or non-finite entries."
+                "delta must be non-negative and finite everywhere; got a tensor with "
+                "negative or non-finite entries."
             )
         return delta_t
     try:
         delta_f = float(delta)
     except (TypeError, ValueError):
         raise ValueError(f"delta must be a positive float or tensor, got {delta!r}.") from None
+    # a number must be positive; a tensor (the epsilon rules' output) may hold zeros,
+    # the eps -> 0 limit, whose range is empty
     if not (math.isfinite(delta_f) and delta_f > 0):
         raise ValueError(f"delta must be positive and finite, got {delta!r}.")
     return torch.tensor(delta_f, device=like.device, dtype=like.dtype)
+
+
+def _small_delta(delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(delta_solved, factor)``: below ``_MIN_DELTA`` solve at ``_MIN_DELTA`` and scale.
+
+    The KL residuals cancel to ~delta out of terms ~sqrt(delta), so below about 1e-12
+    (float64) the solvers lose every digit. The log bounds are ``c sqrt(delta) +
+    O(delta)`` as delta -> 0, so those at ``_MIN_DELTA`` times
+    ``sqrt(delta / _MIN_DELTA)`` are right to a relative ``O(sqrt(_MIN_DELTA))``, and
+    ``delta = 0`` (PPO's range annealed to eps = 0) gives the empty range ``(0, 0)``.
+    """
+    floor = _MIN_DELTA if delta.dtype == torch.float64 else _MIN_DELTA_FLOAT32
+    solved = delta.clamp_min(floor)
+    return solved, torch.sqrt(delta / solved)
 
 
 def _check_finite(name: str, x: torch.Tensor, validate: bool) -> None:
@@ -216,6 +242,7 @@ def discrete_log_bounds(
     lp = log_prob.to(dtype)
     delta_t = _check_delta(delta, lp, validate)
     lp, delta_t = torch.broadcast_tensors(lp, delta_t)
+    delta_t, factor = _small_delta(delta_t)
     # p below `tiny` cannot be represented; its lower bound is far beyond any ratio anyway
     log_tiny = math.log(torch.finfo(dtype).tiny)
     lp = lp.clamp(min=log_tiny, max=0.0)
@@ -232,8 +259,8 @@ def discrete_log_bounds(
     log_high = torch.where(at_one, torch.zeros_like(lp), log_high.clamp_min(0.0))
 
     finfo = torch.finfo(out_dtype)
-    log_low = y_low.clamp(min=finfo.min, max=0.0)
-    return log_low.to(out_dtype), log_high.clamp(max=finfo.max).to(out_dtype)
+    log_low = (factor * y_low).clamp(min=finfo.min, max=0.0)
+    return log_low.to(out_dtype), (factor * log_high).clamp(max=finfo.max).to(out_dtype)
 
 
 def discrete_delta_from_epsilon(
@@ -253,12 +280,14 @@ def discrete_delta_from_epsilon(
     with :math:`g` of Eq. 4. With it TRGPPO's ranges are never narrower than PPO's and its
     maximal KL equals PPO's (Theorem 4). Samples with ``p (1+eps) >= 1`` cannot reach
     PPO's upper ratio at all and take no part in ``p+``. A batch with no usable sample
-    on either side gives the smallest positive delta, so truncation yields PPO's range.
+    on either side gives delta 0, an empty range, so truncation yields PPO's range.
 
     Args:
         log_prob: :math:`\\log\\pi_{old}(a_t|s_t)` of the batch, any shape.
         advantage: :math:`\\hat A_t`, same number of elements as ``log_prob``.
-        clip_epsilon: PPO's :math:`\\epsilon` in (0, 1).
+        clip_epsilon: PPO's :math:`\\epsilon` in [0, 1), a float or a 0-d tensor (e.g.
+            ``ClipPPOLoss``'s annealed ``clip_epsilon`` buffer; its value is not checked,
+            which would synchronise). ``eps = 0`` gives delta 0.
         dim: reduce over this dimension only (one batch per remaining index, e.g. one
             per independent run), keeping it with size 1. Default: the whole tensor.
 
@@ -288,8 +317,7 @@ def discrete_delta_from_epsilon(
         lp = log_prob.to(dtype).clamp(max=0.0)
         adv = advantage.reshape(log_prob.shape).to(device=lp.device)
         reduce = {"dim": dim, "keepdim": True}
-    log_up = math.log1p(clip_epsilon)
-    log_down = math.log1p(-clip_epsilon)
+    log_up, log_down = _log_epsilon_sides(clip_epsilon, dtype, lp.device)
     ninf = torch.full_like(lp, -math.inf)
     usable_up = (adv > 0) & (lp + log_up < 0)
     lp_plus = torch.where(usable_up, lp, ninf).amax(**reduce)
@@ -304,8 +332,7 @@ def discrete_delta_from_epsilon(
         bernoulli_kl(lp_minus.clamp_min(-1e30), lp_minus.clamp_min(-1e30) + log_down),
         torch.zeros_like(lp_minus),
     )
-    delta = torch.maximum(kl_up, kl_down).nan_to_num(0.0).to(log_prob.dtype)
-    return delta.clamp_min(torch.finfo(log_prob.dtype).tiny)
+    return torch.maximum(kl_up, kl_down).nan_to_num(0.0).clamp_min(0.0).to(log_prob.dtype)
 
 
 # --------------------------------------------------------------------------------------
@@ -335,14 +362,17 @@ def gaussian_family_kl(tau: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
 
 
 def _gaussian_kl_and_grad(tau: torch.Tensor, z2: torch.Tensor):
+    # With s = (1-tau)(1+tau z^2) and s' = z^2 - 1 - 2 tau z^2 = ds/dtau, each dimension's
+    # KL is (log s + (1 + tau^2 z^2)/s - 1)/2 = (log s - tau s'/s)/2 and its derivative
+    # tau/2 (s'^2/s^2 + 2 z^2/s): the sign of tau, as it must be. Written in as few
+    # tensor ops as it takes: at 64 samples each op's dispatch is the cost.
     t = tau.unsqueeze(-1)
     tz2 = t * z2
-    s = (1 - t) * (1 + tz2)
-    ds = z2 - 1 - 2 * tz2
-    kl = 0.5 * (torch.log1p(-t) + torch.log1p(tz2) + (1 + t * tz2) / s - 1)
-    # d KL / d tau = tau/2 (s'^2 / s^2 + 2 z^2 / s): the sign of tau, as it must be
-    grad = 0.5 * t * (ds * ds / (s * s) + 2 * z2 / s)
-    return kl.sum(-1), grad.sum(-1)
+    r = torch.reciprocal((1 - t) * (1 + tz2))
+    q = torch.add(z2 - 1, tz2, alpha=-2) * r  # s'/s
+    kl = (torch.log1p(tz2) - t * q).sum(-1) + z2.shape[-1] * torch.log1p(-tau)
+    grad = torch.addcmul(q * q, z2, r, value=2).sum(-1)
+    return 0.5 * kl, (0.5 * tau) * grad
 
 
 def _gaussian_family_log_ratio(tau: torch.Tensor, z2: torch.Tensor) -> torch.Tensor:
@@ -379,43 +409,49 @@ def _reverse_family_log_ratio(tau: torch.Tensor, a2: torch.Tensor) -> torch.Tens
 
 
 def _family_roots(
-    kl_and_grad, z2: torch.Tensor, delta: torch.Tensor, pole_low: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(tau_-, tau_+)`` with ``KL(tau) = delta`` on each side of 0: Newton in a bracket.
+    kl_and_grad, z2: torch.Tensor, delta: torch.Tensor, pole_low: torch.Tensor, steps: int
+) -> torch.Tensor:
+    """``tau`` of shape ``[2, ...]``: the roots of ``KL(tau) = delta`` below and above 0.
 
     KL is increasing in |tau| on each side and blows up at the ends of the family
     (tau -> 1 and tau -> ``pole_low``). Newton starts from the quadratic estimate
     ``KL ~ tau^2/4 sum(z^4 + 1)`` (the same for both families); a step that leaves the
     current bracket ``[inner, outer]`` is replaced by bisection, so the iterate never
     leaves the domain. Both sides run as one stacked batch to halve the kernel launches.
+    ``pole_low`` is -inf where the family has no pole below (z = 0): there the first
+    outer bound is ``1 - exp(2 delta / d + 1)``, where even the z = 0 term of the KL,
+    ``d/2 (log(1-tau) + 1/(1-tau) - 1)``, exceeds delta.
     """
     start = 2 * torch.sqrt(delta / (z2 * z2 + 1).sum(-1))
+    no_pole = -torch.expm1(2 * delta / z2.shape[-1] + 1)
+    pole_low = torch.where(torch.isinf(pole_low), no_pole, pole_low)
     outer = torch.stack([pole_low, torch.ones_like(pole_low)])
     inner = torch.zeros_like(outer)
     tau = torch.stack([torch.maximum(-start, 0.5 * pole_low), torch.clamp(start, max=0.5)])
     z2 = z2.expand(2, *z2.shape)
-    for _ in range(_GAUSSIAN_NEWTON_STEPS):
+    for _ in range(steps):
         kl, grad = kl_and_grad(tau, z2)
-        beyond = kl > delta
+        excess = kl - delta
+        beyond = excess > 0
         outer = torch.where(beyond, tau, outer)
         inner = torch.where(beyond, inner, tau)
-        newton = tau - (kl - delta) / grad
+        newton = tau - excess / grad
         inside = (newton - inner) * (newton - outer) <= 0
-        finite_outer = torch.where(torch.isinf(outer), 2 * tau - 1, outer)
-        tau = torch.where(inside, newton, 0.5 * (inner + finite_outer))
-    return tau[0], tau[1]
+        tau = torch.where(inside, newton, 0.5 * (inner + outer))
+    return tau
 
 
-def _gaussian_roots(z2: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _gaussian_roots(z2: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
     # -1/m, or -inf when every z_i = 0 (the range then only widens the variance)
-    return _family_roots(_gaussian_kl_and_grad, z2, delta, -1 / z2.amax(-1))
+    pole_low = -1 / z2.amax(-1)
+    return _family_roots(_gaussian_kl_and_grad, z2, delta, pole_low, _GAUSSIAN_NEWTON_STEPS)
 
 
-def _reverse_roots(a2: torch.Tensor, delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _reverse_roots(a2: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
     # v = 0 at tau = (1 - sqrt(1 + 4/a^2))/2, written without cancellation; -inf at a = 0
     a2s = a2.squeeze(-1)
     pole_low = -2 / (a2s + torch.sqrt(a2s * a2s + 4 * a2s))
-    return _family_roots(_reverse_family_kl_and_grad, a2, delta, pole_low)
+    return _family_roots(_reverse_family_kl_and_grad, a2, delta, pole_low, _REFERENCE_NEWTON_STEPS)
 
 
 def gaussian_log_bounds(
@@ -450,9 +486,10 @@ def gaussian_log_bounds(
             (``KL2Clip_reduce.py``), the same reduction but the 1-D problem solved for the
             REVERSE divergence ``KL(new || old) = (v + m^2 - 1 - log v) / 2``, here
             exactly (the code reads a float32 table); its new policies form the family
-            ``m = tau rho``, ``v = (1 - tau)(1 + tau (1 - tau) rho^2)``. The released
-            code does not truncate these bounds to PPO's range: callers that reproduce
-            it skip :func:`truncate_log_bounds`.
+            ``m = tau rho``, ``v = (1 - tau)(1 + tau (1 - tau) rho^2)``; it needs
+            ``delta / d <= 0.18`` (along the family the reverse KL is not monotone for
+            small ``rho`` beyond 0.26). The released code does not truncate these bounds
+            to PPO's range: callers that reproduce it skip :func:`truncate_log_bounds`.
         validate: check the inputs (one host synchronisation).
 
     Returns:
@@ -482,6 +519,19 @@ def gaussian_log_bounds(
     zc = z.to(dtype).clamp(-_MAX_ABS_Z, _MAX_ABS_Z)
     delta_t = _check_delta(delta, zc, validate)
     d = zc.shape[-1]
+    if method == "reference":
+        too_big = None
+        if not isinstance(delta, torch.Tensor):
+            too_big = float(delta) / d > _REFERENCE_MAX_DELTA_PER_DIM
+        elif validate:
+            too_big = bool((delta_t / d > _REFERENCE_MAX_DELTA_PER_DIM).any())
+        if too_big:
+            raise ValueError(
+                f"delta / action_dim must be at most {_REFERENCE_MAX_DELTA_PER_DIM} for "
+                f"method='reference' (got delta {delta!r} for d = {d}): beyond about 0.26 "
+                f"its reverse-KL problem has several stationary points. The released "
+                f"code's rule gives 0.03 at eps = 0.2."
+            )
     if method == "exact":
         z2 = zc * zc
         scale = 1
@@ -489,18 +539,28 @@ def gaussian_log_bounds(
         z2 = (zc * zc).mean(-1, keepdim=True)
         delta_t = delta_t / d
         scale = d
-    batch_shape = torch.broadcast_shapes(z2.shape[:-1], delta_t.shape)
-    z2 = z2.expand(*batch_shape, z2.shape[-1])
-    delta_t = delta_t.expand(batch_shape)
-    if method == "reference":
-        tau_low, tau_up = _reverse_roots(z2, delta_t)
-        log_ratio = _reverse_family_log_ratio
+    if delta_t.ndim == 0:  # the common case, without broadcast_shapes' Python cost
+        batch_shape = z2.shape[:-1]
     else:
-        tau_low, tau_up = _gaussian_roots(z2, delta_t)
-        log_ratio = _gaussian_family_log_ratio
-    log_high = scale * log_ratio(tau_up, z2)
-    log_low = scale * log_ratio(tau_low, z2)
-    return log_low.clamp(max=0.0).to(out_dtype), log_high.clamp(min=0.0).to(out_dtype)
+        batch_shape = torch.broadcast_shapes(z2.shape[:-1], delta_t.shape)
+        z2 = z2.expand(*batch_shape, z2.shape[-1])
+    factor = None
+    if isinstance(delta, torch.Tensor):
+        delta_t, factor = _small_delta(delta_t.expand(batch_shape))
+    elif float(delta) / scale < _MIN_DELTA:  # a number: decided here, no tensor ops
+        delta_t, factor = _small_delta(delta_t.expand(batch_shape))
+    if method == "reference":
+        tau = _reverse_roots(z2, delta_t)
+        log_ratio = _reverse_family_log_ratio(tau, z2.expand(2, *z2.shape))
+    else:
+        tau = _gaussian_roots(z2, delta_t)
+        log_ratio = _gaussian_family_log_ratio(tau, z2.expand(2, *z2.shape))
+    if scale != 1:
+        log_ratio = scale * log_ratio
+    if factor is not None:
+        log_ratio = factor * log_ratio
+    log_low, log_high = log_ratio[0].clamp(max=0.0), log_ratio[1].clamp(min=0.0)
+    return log_low.to(out_dtype), log_high.to(out_dtype)
 
 
 def gaussian_delta_from_epsilon(
@@ -530,7 +590,9 @@ def gaussian_delta_from_epsilon(
     This is the continuous-action counterpart of the discrete rule of Section 5.2.
 
     Args:
-        clip_epsilon: PPO's :math:`\\epsilon` in (0, 1).
+        clip_epsilon: PPO's :math:`\\epsilon` in [0, 1); a 0-d tensor gives a tensor
+            (its value unchecked, so that a scheduled ``clip_epsilon`` buffer costs no
+            host synchronisation). ``eps = 0`` gives 0.
         action_dim: the action dimension ``d >= 1``.
         side: ``"upper"`` (default) or ``"lower"``.
         rule: ``"consistent"`` (default) or ``"reference"``.
@@ -548,11 +610,17 @@ def gaussian_delta_from_epsilon(
     if rule not in DELTA_RULES:
         raise ValueError(f"rule must be one of {DELTA_RULES}, got {rule!r}.")
     d = action_dim
-    log_r = math.log1p(clip_epsilon) if side == "upper" else math.log1p(-clip_epsilon)
+    if isinstance(clip_epsilon, torch.Tensor):
+        dtype = _compute_dtype(clip_epsilon.dtype, clip_epsilon.device)
+        log_up, log_down = _log_epsilon_sides(clip_epsilon, dtype, clip_epsilon.device)
+        log_r, expm1 = (log_up if side == "upper" else log_down), torch.expm1
+    else:
+        log_r = math.log1p(clip_epsilon) if side == "upper" else math.log1p(-clip_epsilon)
+        expm1 = math.expm1
     if rule == "reference":
         big_l = -2 * log_r / d
-        return d * (-big_l + math.expm1(big_l)) / 2
-    return -log_r + d / 2 * math.expm1(2 / d * log_r)
+        return d * (-big_l + expm1(big_l)) / 2
+    return -log_r + d / 2 * expm1(2 / d * log_r)
 
 
 # --------------------------------------------------------------------------------------
@@ -562,9 +630,25 @@ def gaussian_delta_from_epsilon(
 
 def _check_epsilon(clip_epsilon) -> None:
     if isinstance(clip_epsilon, torch.Tensor):
-        clip_epsilon = float(clip_epsilon)
-    if not (isinstance(clip_epsilon, (int, float)) and 0 < clip_epsilon < 1):
-        raise ValueError(f"clip_epsilon must lie in (0, 1), got {clip_epsilon!r}.")
+        # a schedule's buffer: its value would cost a host synchronisation, its kind not
+        if clip_epsilon.numel() != 1 or not clip_epsilon.is_floating_point():
+            raise ValueError(
+                f"clip_epsilon must be a number or a one-element floating-point tensor, got "
+                f"shape {tuple(clip_epsilon.shape)} and dtype {clip_epsilon.dtype}."
+            )
+        return
+    if isinstance(clip_epsilon, bool) or not (
+        isinstance(clip_epsilon, (int, float)) and 0 <= clip_epsilon < 1
+    ):
+        raise ValueError(f"clip_epsilon must lie in [0, 1), got {clip_epsilon!r}.")
+
+
+def _log_epsilon_sides(clip_epsilon, dtype: torch.dtype, device) -> tuple:
+    """``(log(1+eps), log(1-eps))``, as tensors of ``dtype`` for a tensor epsilon."""
+    if isinstance(clip_epsilon, torch.Tensor):
+        eps = clip_epsilon.to(device=device, dtype=dtype).reshape(())
+        return torch.log1p(eps), torch.log1p(-eps)
+    return math.log1p(clip_epsilon), math.log1p(-clip_epsilon)
 
 
 def truncate_log_bounds(

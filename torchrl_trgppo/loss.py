@@ -14,6 +14,7 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl_trgppo.kl2clip import truncate_log_bounds
 from torchrl_trgppo.modules import (
     _gaussian_parts,
+    _prob_module,
     check_trgppo_settings,
     default_truncate,
     is_discrete,
@@ -167,6 +168,13 @@ class TRGClipPPOLoss(ClipPPOLoss):
         **kwargs,
     ):
         check_trgppo_settings(delta, clip_epsilon, method, delta_side)
+        # TorchRL's legacy aliases, mapped before we look at the actor
+        if actor_network is None:
+            actor_network = kwargs.pop("actor", None)
+        if critic_network is None:
+            critic_network = kwargs.pop("critic", None)
+        if actor_network is None:
+            raise TypeError("TRGClipPPOLoss needs actor_network (or its alias actor).")
         reject_composite(actor_network)
         # per-forward scratch space, mutated in place: attribute assignment on a
         # LossModule goes through nn.Module.__setattr__, which costs on every minibatch
@@ -188,6 +196,17 @@ class TRGClipPPOLoss(ClipPPOLoss):
         if bounds is not None:
             return bounds
         return super()._clip_bounds
+
+    def _set_in_keys(self):
+        super()._set_in_keys()
+        # the old distribution's parameters (loc/scale, logits, ...) the bounds are
+        # computed from; the bounds KLToClip writes are read when present but, like the
+        # advantage for ClipPPOLoss, not required (see KLToClip.out_keys)
+        keys = list(self._in_keys)
+        for key in _prob_module(self.actor_network).in_keys:
+            if key not in keys:
+                keys.append(key)
+        self._in_keys = keys
 
     @property
     def out_keys(self):
@@ -238,7 +257,8 @@ class TRGClipPPOLoss(ClipPPOLoss):
                         target_params=self.target_critic_network_params,
                     )
                     advantage = tensordict.get(self.tensor_keys.advantage)
-            log_low, log_high = trgppo_log_bounds(
+            # truncated (or not) by trgppo_log_bounds itself
+            return trgppo_log_bounds(
                 old_dist,
                 tensordict.get(self.tensor_keys.action),
                 tensordict.get(self.tensor_keys.sample_log_prob),

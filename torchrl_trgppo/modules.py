@@ -153,7 +153,7 @@ def old_distribution(actor, tensordict: TensorDictBase) -> D.Distribution:
 def resolve_delta(
     delta,
     dist: D.Distribution,
-    clip_epsilon: float,
+    clip_epsilon: float | torch.Tensor,
     method: str,
     log_prob: torch.Tensor | None = None,
     advantage: torch.Tensor | None = None,
@@ -179,7 +179,10 @@ def resolve_delta(
         return discrete_delta_from_epsilon(log_prob, advantage, clip_epsilon)
     action_dim = dist.event_shape[-1] if len(dist.event_shape) else dist.batch_shape[-1]
     rule = "reference" if method == "reference" else "consistent"
-    return gaussian_delta_from_epsilon(clip_epsilon, int(action_dim), delta_side, rule)
+    delta = gaussian_delta_from_epsilon(clip_epsilon, int(action_dim), delta_side, rule)
+    if isinstance(delta, torch.Tensor) or delta > 0:
+        return delta
+    return torch.zeros((), dtype=torch.float64)  # eps annealed to 0: only tensors hold 0
 
 
 def anneal_log_bounds(
@@ -228,8 +231,15 @@ def trgppo_log_bounds(
     Returns:
         ``(log_low, log_high)`` of shape ``B``.
     """
-    eps = float(clip_epsilon)
-    delta = resolve_delta(delta, dist, eps, method, log_prob, advantage, delta_side)
+    if (
+        isinstance(clip_epsilon, torch.Tensor)
+        and clip_epsilon.device.type == "cpu"
+        and not torch.compiler.is_compiling()
+    ):
+        # reading a CPU tensor synchronises nothing and saves a dozen tensor ops; on an
+        # accelerator, or compiled, ClipPPOLoss's scheduled buffer stays a tensor
+        clip_epsilon = float(clip_epsilon)
+    delta = resolve_delta(delta, dist, clip_epsilon, method, log_prob, advantage, delta_side)
     if is_discrete(dist):
         log_low, log_high = discrete_log_bounds(log_prob, delta, validate=validate)
     else:
@@ -282,8 +292,10 @@ class KLToClip(TensorDictModuleBase):
             categorical policies, and for Gaussian ones the rule that matches PPO's ratio
             at the mode on ``delta_side`` (the released code's formula for its reverse
             divergence with ``method="reference"``). Defaults to ``"auto"``.
-        clip_epsilon (float): PPO's :math:`\\epsilon`, for the truncation and ``"auto"``.
-            Defaults to 0.2.
+        clip_epsilon (float or Tensor): PPO's :math:`\\epsilon`, for the truncation and
+            ``"auto"``. Defaults to 0.2. Pass a loss's buffer
+            (``KLToClip(actor, clip_epsilon=loss.clip_epsilon)``) to share its schedule:
+            TorchRL's scripts anneal it in place.
         method (str): Gaussian bounds: ``"exact"`` (default), ``"isotropic"`` (the
             reduction as the paper's text states it: ``KL(old || new)``, truncated) or
             ``"reference"`` (the released code: reverse ``KL(new || old)``, untruncated).
@@ -361,7 +373,12 @@ class KLToClip(TensorDictModuleBase):
         reject_composite(self._prob_module)
         check_trgppo_settings(delta, clip_epsilon, method, delta_side)
         self.delta = delta
-        self.clip_epsilon = float(clip_epsilon)
+        if isinstance(clip_epsilon, torch.Tensor):
+            # the same tensor, not a copy: a loss's annealed clip_epsilon buffer passed
+            # here anneals these bounds too
+            self.register_buffer("clip_epsilon", clip_epsilon, persistent=False)
+        else:
+            self.clip_epsilon = float(clip_epsilon)
         self.method = method
         self.delta_side = delta_side
         self.truncate = default_truncate(method, truncate)
@@ -461,7 +478,12 @@ def check_trgppo_settings(delta, clip_epsilon, method, delta_side: str = "upper"
             raise ValueError(f"delta must be a positive number or 'auto', got {delta!r}.")
     if isinstance(clip_epsilon, (tuple, list)):
         raise ValueError("clip_epsilon must be a single float for TRGPPO, not a tuple.")
-    if not 0 < float(clip_epsilon) < 1:
+    if isinstance(clip_epsilon, torch.Tensor) and clip_epsilon.numel() != 1:
+        raise ValueError(
+            f"clip_epsilon must be a float or a one-element tensor, got shape "
+            f"{tuple(clip_epsilon.shape)}."
+        )
+    if not 0 < float(clip_epsilon) < 1:  # at construction: its schedule may reach 0 later
         raise ValueError(f"clip_epsilon must lie in (0, 1), got {clip_epsilon!r}.")
     if method not in GAUSSIAN_METHODS:
         raise ValueError(f"method must be one of {GAUSSIAN_METHODS}, got {method!r}.")

@@ -1,0 +1,153 @@
+"""TRGClipPPOLoss against ClipPPOLoss, minibatch by minibatch, as TorchRL's scripts call it.
+
+The actor is the one TorchRL's ``sota-implementations/ppo/ppo_mujoco.py`` builds for
+HalfCheetah (17 observations, 6 actions, 64-64 tanh MLP, ``AddStateIndependentNormalScale``,
+``TanhNormal``); each timed call is forward + backward of one 64-sample minibatch of a
+2048-sample batch, one thread. Printed, each as a ratio to ``ClipPPOLoss`` measured in
+the same run (interleaved rounds, median of rounds):
+
+* TRGClipPPOLoss computing the bounds itself (the two-line swap, no ``KLToClip``);
+* TRGClipPPOLoss reading the bounds ``KLToClip`` wrote once per batch (its one call per
+  batch is amortised over the batch's 32 minibatches x 10 epochs and included);
+* both again under ``torch.compile(fullgraph=True)`` (``validate=False``), against a
+  compiled ``ClipPPOLoss``.
+
+    python benchmarks/bench_loss_overhead.py [--rounds 7] [--no-compile]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
+from torch import nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import ClipPPOLoss
+
+from torchrl_trgppo import KLToClip, TRGClipPPOLoss
+
+OBS, ACT, BATCH, MB = 17, 6, 2048, 64
+UPDATES_PER_BATCH = 10 * BATCH // MB
+
+
+def make_actor_critic():
+    torch.manual_seed(0)
+    net = nn.Sequential(
+        nn.Linear(OBS, 64), nn.Tanh(), nn.Linear(64, 64), nn.Tanh(), nn.Linear(64, ACT),
+        AddStateIndependentNormalScale(ACT, scale_lb=1e-8),
+    )  # fmt: skip
+    actor = ProbabilisticActor(
+        TensorDictModule(net, ["observation"], ["loc", "scale"]),
+        ["loc", "scale"],
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": -torch.ones(ACT), "high": torch.ones(ACT), "tanh_loc": False},
+        return_log_prob=True,
+    )
+    critic = ValueOperator(
+        nn.Sequential(nn.Linear(OBS, 64), nn.Tanh(), nn.Linear(64, 64), nn.Tanh(),
+                      nn.Linear(64, 1)),
+        in_keys=["observation"],
+    )  # fmt: skip
+    return actor, critic
+
+
+def make_batch(actor):
+    torch.manual_seed(1)
+    td = TensorDict(observation=torch.randn(BATCH, OBS), batch_size=[BATCH])
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        actor(td)
+    td["advantage"] = torch.randn(BATCH, 1)
+    td["value_target"] = torch.randn(BATCH, 1)
+    return td
+
+
+def time_calls(fn, minibatches, calls: int) -> float:
+    start = time.perf_counter()
+    for i in range(calls):
+        out = fn(minibatches[i % len(minibatches)])
+        (out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]).backward()
+    return (time.perf_counter() - start) / calls
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description="TRGClipPPOLoss vs ClipPPOLoss per minibatch")
+    parser.add_argument("--rounds", type=int, default=7)
+    parser.add_argument("--calls", type=int, default=320, help="minibatches per round")
+    parser.add_argument("--no-compile", action="store_true")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    actor, critic = make_actor_critic()
+    batch = make_batch(actor)
+    common = {"entropy_coeff": 0.0, "critic_coeff": 1.0, "loss_critic_type": "l2"}
+    ppo = ClipPPOLoss(actor, critic, clip_epsilon=0.2, **common)
+    trg = TRGClipPPOLoss(actor, critic, clip_epsilon=0.2, **common)
+    kl_to_clip = KLToClip(actor, clip_epsilon=0.2)
+    with_bounds = kl_to_clip(batch.clone())
+    keys = [*trg.in_keys, "advantage", "value_target"]
+    plain = [batch[i : i + MB].select(*keys, strict=False) for i in range(0, BATCH, MB)]
+    bounded = [
+        with_bounds[i : i + MB].select(*keys, *kl_to_clip.out_keys, strict=False)
+        for i in range(0, BATCH, MB)
+    ]
+
+    def kl_to_clip_per_minibatch() -> float:
+        start = time.perf_counter()
+        for _ in range(5):
+            with torch.no_grad():
+                kl_to_clip(batch.clone(False))
+        return (time.perf_counter() - start) / 5 / UPDATES_PER_BATCH
+
+    cases = {
+        "ClipPPOLoss": (ppo, plain),
+        "TRGClipPPOLoss": (trg, plain),
+        "TRGClipPPOLoss + KLToClip": (trg, bounded),
+    }
+    if not args.no_compile:
+        ppo_c = ClipPPOLoss(actor, critic, clip_epsilon=0.2, **common)
+        trg_c = TRGClipPPOLoss(actor, critic, clip_epsilon=0.2, validate=False, **common)
+        cases["ClipPPOLoss, compiled"] = (torch.compile(ppo_c, fullgraph=True), plain)
+        cases["TRGClipPPOLoss, compiled"] = (torch.compile(trg_c, fullgraph=True), plain)
+        cases["TRGClipPPOLoss + KLToClip, compiled"] = (
+            torch.compile(trg_c, fullgraph=True),
+            bounded,
+        )
+    for fn, mbs in cases.values():  # warm-up (and compilation)
+        time_calls(fn, mbs, 20)
+    times = {name: [] for name in cases}
+    kl_cost = []
+    for _ in range(args.rounds):
+        for name, (fn, mbs) in cases.items():
+            times[name].append(time_calls(fn, mbs, args.calls))
+        kl_cost.append(kl_to_clip_per_minibatch())
+    med = {name: statistics.median(t) for name, t in times.items()}
+    kl = statistics.median(kl_cost)
+    print(f"one thread, {MB}-sample minibatches, forward + backward, median of {args.rounds}")
+    print(f"KLToClip, one call per {BATCH}-sample batch: {kl * UPDATES_PER_BATCH * 1e3:.2f} ms")
+    rows = [
+        ("ClipPPOLoss", "ClipPPOLoss", 0.0, "1.00"),
+        ("TRGClipPPOLoss (no KLToClip)", "TRGClipPPOLoss", 0.0, "<= 1.25 (target 1.10)"),
+        ("TRGClipPPOLoss + KLToClip", "TRGClipPPOLoss + KLToClip", kl, "<= 1.05"),
+    ]
+    if not args.no_compile:
+        rows += [
+            ("compiled TRGClipPPOLoss", "TRGClipPPOLoss, compiled", 0.0, "<= 1.10"),
+            ("compiled TRGClipPPOLoss + KLToClip", "TRGClipPPOLoss + KLToClip, compiled", kl,
+             ""),
+        ]  # fmt: skip
+    print("| loss | ms per minibatch | ratio to ClipPPOLoss (same mode) | goal |")
+    print("|---|---|---|---|")
+    for label, name, extra, goal in rows:
+        base = med["ClipPPOLoss, compiled" if "compiled" in name else "ClipPPOLoss"]
+        t = med[name] + extra
+        print(f"| {label} | {t * 1e3:.3f} | {t / base:.3f} | {goal} |")
+    if not args.no_compile:
+        print(f"| compiled ClipPPOLoss | {med['ClipPPOLoss, compiled'] * 1e3:.3f} | 1.000 | |")
+
+
+if __name__ == "__main__":
+    main()
