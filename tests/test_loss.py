@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 from tensordict import TensorDict
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.nn import AddStateIndependentNormalScale, NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import (
@@ -421,3 +421,115 @@ def test_anneal_factor_shrinks_the_range_in_ratio_space():
     torch.testing.assert_close(
         1 - half["clip_log_low"].exp(), 0.5 * (1 - full["clip_log_low"].exp())
     )
+
+
+# ------------------------------------------------ drop-in parity with TorchRL's PPO scripts
+
+
+def torchrl_script_actor(kind: str):
+    """The actor as sota-implementations/ppo builds it (ppo_mujoco.py / ppo_atari.py)."""
+    torch.manual_seed(0)
+    if kind == "mujoco":
+        net = nn.Sequential(
+            nn.Linear(OBS, 64), nn.Tanh(), nn.Linear(64, ACT),
+            AddStateIndependentNormalScale(ACT, scale_lb=1e-8),
+        )  # fmt: skip
+        return ProbabilisticActor(
+            TensorDictModule(net, ["observation"], ["loc", "scale"]),
+            ["loc", "scale"],
+            distribution_class=TanhNormal,
+            distribution_kwargs={
+                "low": -torch.ones(ACT),
+                "high": torch.ones(ACT),
+                "tanh_loc": False,
+            },
+            return_log_prob=True,
+        )
+    net = nn.Sequential(nn.Linear(OBS, 64), nn.ReLU(), nn.Linear(64, N_ACTIONS))
+    return ProbabilisticActor(
+        TensorDictModule(net, ["observation"], ["logits"]),
+        ["logits"],
+        distribution_class=OneHotCategorical,
+        return_log_prob=True,
+    )
+
+
+def collected(actor):
+    """A batch laid out as TorchRL's collectors write it, next step included."""
+    td = batch(actor)
+    td["next"] = TensorDict(
+        {
+            "observation": torch.randn(B, OBS),
+            "reward": torch.randn(B, 1),
+            "done": torch.zeros(B, 1, dtype=torch.bool),
+            "terminated": torch.zeros(B, 1, dtype=torch.bool),
+        },
+        [B],
+    )
+    return td
+
+
+@pytest.mark.parametrize("kind", ["mujoco", "atari"])
+def test_annealed_clip_epsilon_reaching_zero(kind):
+    """TorchRL's scripts anneal loss.clip_epsilon in place; at 0 the range is PPO's, [1, 1]."""
+    actor = torchrl_script_actor(kind)
+    td = collected(actor)
+    loss = TRGClipPPOLoss(actor, critic(), clip_epsilon=0.2, delta="auto")
+    ppo = ClipPPOLoss(actor, critic(), clip_epsilon=0.2)
+    kl_to_clip = KLToClip(actor, clip_epsilon=loss.clip_epsilon)  # shares the schedule
+    for alpha in (1.0, 0.5, 1e-4, 0.0):
+        loss.clip_epsilon.copy_(torch.tensor(0.2 * alpha))
+        ppo.clip_epsilon.copy_(torch.tensor(0.2 * alpha))
+        out = loss(td.clone())
+        assert torch.isfinite(out["loss_objective"])
+        assert out["clip_upper_mean"] >= 1 + 0.2 * alpha - 1e-6
+        bounded = kl_to_clip(td.clone())
+        assert torch.isfinite(bounded["clip_log_high"]).all()
+    # at eps = 0 both ranges are exactly [1, 1], so the losses agree
+    assert out["clip_upper_max"] == 1 and out["clip_lower_min"] == 1
+    assert (bounded["clip_log_high"] == 0).all() and (bounded["clip_log_low"] == 0).all()
+    perturb(actor, 0.05)
+    torch.testing.assert_close(
+        loss(td.clone())["loss_objective"], ppo(td.clone())["loss_objective"]
+    )
+
+
+def test_legacy_actor_critic_keywords():
+    actor, value = torchrl_script_actor("mujoco"), critic()
+    loss = TRGClipPPOLoss(actor=actor, critic=value, clip_epsilon=0.2)
+    assert loss.actor_network is not None and loss.critic_network is not None
+    assert torch.isfinite(loss(collected(actor))["loss_objective"])
+    with pytest.raises(TypeError, match="actor_network"):
+        TRGClipPPOLoss(critic=value)
+
+
+@pytest.mark.parametrize("kind", ["mujoco", "atari"])
+def test_in_keys_select_round_trip(kind):
+    """loss(td.select(*loss.in_keys, ...)) works where ClipPPOLoss's does."""
+    actor = torchrl_script_actor(kind)
+    td = collected(actor)
+    loss = TRGClipPPOLoss(actor, critic(), clip_epsilon=0.2)
+    params = ["loc", "scale"] if kind == "mujoco" else ["logits"]
+    assert set(params) <= set(loss.in_keys)
+    assert set(ClipPPOLoss(actor, critic()).in_keys) <= set(loss.in_keys)
+    out = loss(td.select(*loss.in_keys, "advantage", "value_target"))
+    assert torch.isfinite(out["loss_objective"])
+    # without the advantage the loss runs its value estimator, as ClipPPOLoss does
+    out = loss(td.select(*loss.in_keys))
+    assert torch.isfinite(out["loss_objective"])
+
+
+@pytest.mark.parametrize("kind", ["mujoco", "atari"])
+def test_compiles_with_fullgraph(kind):
+    actor = torchrl_script_actor(kind)
+    td = collected(actor)
+    perturb(actor, 0.05)
+    # TorchRL 0.15's own ClipPPOLoss breaks the graph in the entropy of a OneHotCategorical
+    # (sample_and_log_prob on _one_hot_wrapper): compare without the entropy term there
+    kw = {"clip_epsilon": 0.2, "validate": False, "entropy_bonus": kind == "mujoco"}
+    eager = TRGClipPPOLoss(actor, critic(), **kw)
+    compiled = torch.compile(TRGClipPPOLoss(actor, critic(), **kw), fullgraph=True)
+    keys = ("loss_objective", "loss_critic", "clip_upper_mean", "kl_max")
+    a, b = eager(td.clone()), compiled(td.clone())
+    for key in keys:
+        torch.testing.assert_close(b[key], a[key], rtol=1e-5, atol=1e-6)

@@ -362,16 +362,18 @@ def gaussian_family_kl(tau: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
 
 
 def _gaussian_kl_and_grad(tau: torch.Tensor, z2: torch.Tensor):
-    # With s = (1-tau)(1+tau z^2) and s' = z^2 - 1 - 2 tau z^2 = ds/dtau, each dimension's
-    # KL is (log s + (1 + tau^2 z^2)/s - 1)/2 = (log s - tau s'/s)/2 and its derivative
-    # tau/2 (s'^2/s^2 + 2 z^2/s): the sign of tau, as it must be. Written in as few
-    # tensor ops as it takes: at 64 samples each op's dispatch is the cost.
+    # With u_i = 1 + tau z_i^2 and r_i = 1/u_i the family's KL and its derivative reduce to
+    #   KL  = 1/2 [ d (log(1-tau) + tau/(1-tau)) + sum_i (log u_i - tau z_i^2 r_i) ]
+    #   KL' = tau/2 [ d/(1-tau)^2 + sum_i (z_i^2 r_i)^2 ]  (the sign of tau, as it must be)
+    # so each Newton step costs a handful of per-dimension tensor ops: at 64 samples it is
+    # the number of ops, not the arithmetic, that costs.
     t = tau.unsqueeze(-1)
     tz2 = t * z2
-    r = torch.reciprocal((1 - t) * (1 + tz2))
-    q = torch.add(z2 - 1, tz2, alpha=-2) * r  # s'/s
-    kl = (torch.log1p(tz2) - t * q).sum(-1) + z2.shape[-1] * torch.log1p(-tau)
-    grad = torch.addcmul(q * q, z2, r, value=2).sum(-1)
+    xr = z2 / (1 + tz2)
+    d = z2.shape[-1]
+    one_m_t = 1 - tau
+    kl = d * (torch.log1p(-tau) + tau / one_m_t) + (torch.log1p(tz2) - t * xr).sum(-1)
+    grad = d / (one_m_t * one_m_t) + (xr * xr).sum(-1)
     return 0.5 * kl, (0.5 * tau) * grad
 
 

@@ -397,10 +397,19 @@ def plot_figures(runs: list[dict], out: Path) -> list[Path]:
     return written
 
 
-def write_readme(runs: list[dict], out: Path, table: str) -> None:
-    """``README.md`` beside the results: our table, the paper's, the figures."""
+DEFAULT_COMMAND = """python examples/train.py -m hydra/launcher=cores seed=0,1,2 \\
+    env=hopper,walker2d,halfcheetah algo=ppo,trgppo progress=false logger=none \\
+    hydra.sweep.dir=runs/mujoco
+python -m torchrl_trgppo.report runs/mujoco results/mujoco --copy-metrics"""
+
+
+def write_readme(runs: list[dict], out: Path, table: str, command: str | None = None) -> None:
+    """``README.md`` beside the results: our table, the paper's, the figures, the metrics'
+    definitions, and ``command``, the commands that made the runs."""
     envs = sorted({r["env"] for r in runs})
-    counts = {(r["env"], r["algo"]) for r in runs}
+    counts = {(r.get("protocol", "modern"), r["env"], r["algo"]) for r in runs}
+    frames = sorted({int(r["frames"]) for r in runs})
+    frames_s = f"{frames[0]:,}" if len(frames) == 1 else f"{frames[0]:,} to {frames[-1]:,}"
     paper = [
         "| task | TRGPPO timesteps (x1000) | PPO timesteps (x1000) | TRGPPO return | PPO return |",
         "|---|---|---|---|---|",
@@ -413,21 +422,28 @@ def write_readme(runs: list[dict], out: Path, table: str) -> None:
             )
     text = f"""# MuJoCo results, measured here
 
-{len(runs)} runs ({len(counts)} task x algorithm cells), 1M frames each unless the table says
-otherwise, on a 2-core CPU with the paper's settings (`configs/config.yaml`). Regenerate:
+{len(runs)} runs ({len(counts)} task x algorithm cells) of {frames_s} frames, on a 2-core
+CPU (`configs/config.yaml`; `protocol` modern or paper, `configs/protocol/`). Regenerate:
 
 ```bash
-python examples/train.py -m hydra/launcher=cores seed=0,1,2 env=hopper,walker2d,halfcheetah \\
-    algo=ppo,trgppo progress=false logger=none hydra.sweep.dir=runs/mujoco
-python -m torchrl_trgppo.report runs/mujoco results/mujoco --copy-metrics
+{command or DEFAULT_COMMAND}
 ```
 
-Each run's `metrics.csv` is in `<env>/<algo>/seed<k>/`; `summary.csv` has one row per run.
-Timesteps to threshold: the first frame count at which the mean return of the last 100
-episodes reaches the paper's threshold (Hopper, Walker2d, HalfCheetah 3000; Swimmer 90;
-Reacher -5), averaged over the runs that reach it. Average return: the last 40% of the
-training episodes. IQM: interquartile mean over seeds with a 95% percentile-bootstrap
-interval.
+Each run's `metrics.csv` is in `[paper/]<env>/<algo>/seed<k>/` (protocol=paper runs under
+`paper/`); `summary.csv` has one row per run.
+
+What the metrics are:
+
+* Per seed, from each run's own training episodes. Timesteps to threshold: the first
+  frame count at which the mean return of the last 100 episodes reaches the paper's
+  threshold (Hopper, Walker2d, HalfCheetah 3000; Swimmer 90; Reacher -5), averaged over
+  the runs that reach it. Average return: the last 40% of the training episodes. IQM:
+  interquartile mean over seeds with a 95% percentile-bootstrap interval.
+* Paper-style, an inference of how the paper computed Table 1 (no code for it was
+  released): the deterministic evaluation episode after every update (`eval_return`),
+  averaged over the seeds into one curve; timesteps to threshold is the first iteration
+  at which that mean curve reaches the threshold, average return the mean of that curve
+  over the last 40% of the iterations.
 
 ## Ours
 
@@ -442,6 +458,7 @@ so the numbers need not agree.
 ## Figures
 
 ![returns](returns.png)
+{"![evaluation returns](eval_returns.png)" if (out / "eval_returns.png").is_file() else ""}
 ![max KL](kl_max.png)
 ![upper clipping range](clip_upper_mean.png)
 ![entropy](entropy.png)
@@ -452,7 +469,7 @@ so the numbers need not agree.
     (out / "README.md").write_text(text)
 
 
-def report(runs_dir, out_dir, copy_metrics: bool = False) -> list[dict]:
+def report(runs_dir, out_dir, copy_metrics: bool = False, command: str | None = None) -> list[dict]:
     """Summary CSV, table and figures for every run below ``runs_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -470,7 +487,7 @@ def report(runs_dir, out_dir, copy_metrics: bool = False) -> list[dict]:
     write_summary_csv(runs, out)
     table = write_table(runs, out)
     plot_figures(runs, out)
-    write_readme(runs, out, table)
+    write_readme(runs, out, table, command)
     return runs
 
 
@@ -486,8 +503,13 @@ def main(argv=None):
         action="store_true",
         help="also copy each run's metrics.csv to OUT_DIR/<env>/<algo>/seed<k>/",
     )
+    parser.add_argument(
+        "--command",
+        help="the commands that made the runs, written into README.md (default: the "
+        "MuJoCo sweep's)",
+    )
     args = parser.parse_args(argv)
-    runs = report(args.runs_dir, args.out_dir, args.copy_metrics)
+    runs = report(args.runs_dir, args.out_dir, args.copy_metrics, args.command)
     print((Path(args.out_dir) / "table.md").read_text())
     print(f"{len(runs)} runs")
 
