@@ -9,6 +9,7 @@ update (the run's epochs x minibatches, Adam state from the checkpoint) with eac
 * ``trgppo_isotropic`` and ``trgppo`` (exact), each with delta matched on the upper side
   (the default) and on the lower side,
 
+(at the configured learning rate, 3e-4: a finished run's annealed rate would be 0),
 and report, over the batch's states, ``max KL(pi_old || pi_new)`` divided by PPO's, the
 mean upper clipping range and the share of samples whose range is wider than PPO's.
 Repeated over ``--repeats`` batches (collection seeds); mean and spread are printed.
@@ -59,11 +60,9 @@ def one_update(run_dir: Path, algo: str, extra: dict, seed: int) -> dict[str, fl
         trainer.optim.load_state_dict(state["optimizer"])
         for env, norm in zip(trainer.collector.envs, state["normalization"]):
             load_normalization_state(env, norm)
-        lr = float(cfg.ppo.lr)
-        if bool(cfg.ppo.anneal_lr):
-            lr *= 1.0 - int(state["frames"]) / int(cfg.total_frames)
+        # the configured rate, not the schedule's: a finished modern run has annealed to 0
         for group in trainer.optim.param_groups:
-            group["lr"] = lr
+            group["lr"] = float(cfg.ppo.lr)
         trainer.collector.set_seed(seed)
         torch.manual_seed(seed)
         batch = next(iter(trainer.collector))

@@ -168,7 +168,10 @@ def run_continuous(
     mu = torch.randn(seeds, 1, generator=g, dtype=torch.float64).requires_grad_()
     log_sigma = torch.zeros(seeds, 1, dtype=torch.float64, requires_grad=True)
     opt = torch.optim.Adam([mu, log_sigma], lr=lr)
-    d = gaussian_delta_from_epsilon(_EPS, 1) if delta == "auto" else delta
+    # the lower side (0.0431), as the committed results/bandit were made; the upper
+    # side, now the library default, gives 0.0377
+    auto = gaussian_delta_from_epsilon(_EPS, 1, side="lower")
+    d = auto if delta == "auto" else delta
     curve = [continuous_expected_reward(mu.detach(), log_sigma.detach().exp())[:, 0]]
     for _ in range(iterations):
         with torch.no_grad():
