@@ -18,14 +18,14 @@ of ``lr`` on the surrogate
   truncated with eps.
 
 The paper does not say how each iteration optimises the surrogate, and the outcome
-depends on it; :func:`sensitivity_grid` measures that dependence. :func:`example1_delta`
+depends on it; :mod:`torchrl_trgppo.bandit_map` maps that dependence. :func:`example1_delta`
 computes the exploration measure of the paper's Algorithm 1 / Example 1 exactly.
 """
 
 from __future__ import annotations
 
-import itertools
 import math
+from pathlib import Path
 
 import torch
 
@@ -47,7 +47,6 @@ __all__ = [
     "plot_curves",
     "run_continuous",
     "run_discrete",
-    "sensitivity_grid",
     "summarize_run",
     "wilson_interval",
     "write_readme",
@@ -206,20 +205,6 @@ def run_continuous(
         "final_mu": final_mu,
         "final_sigma": log_sigma.detach().exp()[:, 0],
     }
-
-
-def sensitivity_grid(problem: str, lrs, epochs_list, seeds: int, iterations: int,
-                     batch: int = 8, algos=("ppo", "trgppo"), seed: int = 0,
-                     baseline: bool = True) -> list[dict]:  # fmt: skip
-    """Trap rates over a grid of step sizes x epochs, one row per (lr, epochs, algo)."""
-    run = run_discrete if problem == "discrete" else run_continuous
-    rows = []
-    for lr, epochs in itertools.product(lrs, epochs_list):
-        for algo in algos:
-            out = run(algo, seeds=seeds, iterations=iterations, batch=batch, epochs=epochs,
-                      lr=lr, seed=seed, baseline=baseline)  # fmt: skip
-            rows.append({"lr": lr, "epochs": epochs, "algo": algo, "trap_rate": out["trap_rate"]})
-    return rows
 
 
 def _check_algo(algo: str) -> None:
@@ -391,22 +376,51 @@ def write_readme(summary: dict, path, command: str) -> str:
         "",
         "The paper: PPO `Delta_0 = 0.8`, `Delta_1 = 0.824`, ..., `Delta_6 ~ 0.999`.",
         "",
-        "## Sensitivity: step size x epochs x baseline",
+        "## Where PPO is trapped: the sensitivity map",
         "",
-        "| bandit | baseline | lr | epochs | PPO trap rate | TRGPPO trap rate |",
-        "|---|---|---|---|---|---|",
+        *_map_section(summary["map"]),
     ]
-    for problem, rows in summary["grid"].items():
-        cells = {}
-        for row in rows:
-            key = (row["baseline"], row["lr"], row["epochs"])
-            cells.setdefault(key, {})[row["algo"]] = row["trap_rate"]
-        for (b, lr, ep), v in cells.items():
-            lines.append(
-                f"| {problem} | {b} | {lr} | {ep} | {v.get('ppo', math.nan):.2f} | "
-                f"{v.get('trgppo', math.nan):.2f} |"
-            )
     text = "\n".join(lines) + "\n"
+    notes = Path(path).with_name("NOTES.md")  # hand-written observations survive reruns
+    if notes.is_file():
+        text += "\n" + notes.read_text()
     with open(path, "w") as f:
         f.write(text)
     return text
+
+
+def _map_section(m: dict) -> list[str]:
+    st = m["settings"]
+    lines = [
+        f"Every combination of actions per iteration {st['actions_per_iteration']}, step "
+        f"size {st['lrs']}, epochs {st['epochs']}, baseline {st['baselines']} and initial "
+        "policy (discrete: uniform, random N(0, 1) logits, Example 1's (0.2, 0.6, 0.2); "
+        "continuous: mean 0, 1.5, 2.25 with sigma 1, i.e. below, at and above the "
+        f"sub-optimal interval), {st['seeds']} seeds per cell, {st['iterations']} "
+        "iterations, for PG, PPO and TRGPPO (delta from eps; and delta 0.03, the paper's "
+        "draft). A seed is trapped when the optimal arm is not strictly the most probable "
+        "(discrete) or the mean is outside (2.5, 5) (continuous) at the end; with a "
+        "baseline and one action per iteration the advantage is 0 and nothing moves. One "
+        "row per cell in `sensitivity.csv`; `sensitivity_discrete.png` and "
+        "`sensitivity_continuous.png` show PPO's trap rate and PPO's minus TRGPPO's.",
+        "",
+        "![discrete map](sensitivity_discrete.png)",
+        "![continuous map](sensitivity_continuous.png)",
+        "",
+        f"Cells where PPO is trapped on at least 20% of the seeds ({len(m['trapped_cells'])}), "
+        "with the other algorithms' rates (95% Wilson intervals for PPO and TRGPPO):",
+        "",
+        "| bandit | actions | init | lr | epochs | baseline | PG | PPO | TRGPPO (auto) "
+        "| TRGPPO (0.03) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in m["trapped_cells"]:
+        b, a, init, lr, ep, base = c["setting"]
+        ci = c["ci"]
+        lines.append(
+            f"| {b} | {a} | {init} | {lr} | {ep} | {base} | {c['pg']:.2f} | {c['ppo']:.2f} "
+            f"[{ci['ppo'][0]:.2f}, {ci['ppo'][1]:.2f}] | {c['trgppo (auto)']:.2f} "
+            f"[{ci['trgppo (auto)'][0]:.2f}, {ci['trgppo (auto)'][1]:.2f}] | "
+            f"{c['trgppo (0.03)']:.2f} |"
+        )
+    return lines

@@ -56,10 +56,11 @@ def train_main() -> None:
 
 
 def run_bandits(cfg) -> dict:
-    """Every algorithm on both bandits, Example 1 and the sensitivity grid -> summary.json."""
+    """Every algorithm on both bandits, Example 1 and the sensitivity map -> summary.json,
+    sensitivity.csv, the figures and README.md."""
     from hydra.core.hydra_config import HydraConfig
 
-    from torchrl_trgppo import bandit
+    from torchrl_trgppo import bandit, bandit_map
 
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -95,22 +96,25 @@ def run_bandits(cfg) -> dict:
     summary["example1"] = {
         algo: bandit.example1_delta(int(cfg.example1_steps), algo) for algo in ("ppo", "trgppo")
     }
-    grid = cfg.grid
-    summary["grid"] = {}
+    m = cfg.map
+    summary["map"] = {"settings": {k: (list(v) if not isinstance(v, (int, float)) else v)
+                                   for k, v in m.items()}}  # fmt: skip
+    rows = []
     for problem in ("discrete", "continuous"):
-        rows = []
-        for b in grid.baseline:
-            for row in bandit.sensitivity_grid(
-                problem,
-                list(grid.lrs),
-                list(grid.epochs),
-                int(grid.seeds),
-                int(cfg.iterations),
-                batch=int(cfg.batch),
-                baseline=bool(b),
-            ):
-                rows.append({**row, "baseline": bool(b)})
-        summary["grid"][problem] = rows
+        rows += bandit_map.run_map(
+            problem,
+            actions_per_iteration=[int(a) for a in m.actions_per_iteration],
+            lrs=[float(x) for x in m.lrs],
+            epochs=[int(e) for e in m.epochs],
+            baselines=[bool(b) for b in m.baselines],
+            seeds=int(m.seeds),
+            iterations=int(m.iterations),
+        )
+        bandit_map.plot_map(rows, out_dir / f"sensitivity_{problem}.png", problem)
+        print(f"{problem:10s} sensitivity map: {sum(r['bandit'] == problem for r in rows)} "
+              f"cells", flush=True)  # fmt: skip
+    bandit_map.write_csv(rows, out_dir / "sensitivity.csv")
+    summary["map"]["trapped_cells"] = bandit_map.trapped_cells(rows)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     overrides = " ".join(HydraConfig.get().overrides.task)
     bandit.write_readme(summary, out_dir / "README.md", f"python examples/bandit.py {overrides}")
