@@ -407,8 +407,10 @@ def _map_section(m: dict) -> list[str]:
         "![discrete map](sensitivity_discrete.png)",
         "![continuous map](sensitivity_continuous.png)",
         "",
-        f"Cells where PPO is trapped on at least 20% of the seeds ({len(m['trapped_cells'])}), "
-        "with the other algorithms' rates (95% Wilson intervals for PPO and TRGPPO):",
+        f"Cells where PPO is trapped on at least 20% of the seeds ({len(m['trapped_cells'])}; "
+        "without the degenerate one-action-with-baseline cells), with the other algorithms' "
+        "rates (95% Wilson intervals for PPO and TRGPPO). With one epoch per iteration the "
+        "ratio is 1 where the gradient is taken and PG, PPO and TRGPPO coincide exactly.",
         "",
         "| bandit | actions | init | lr | epochs | baseline | PG | PPO | TRGPPO (auto) "
         "| TRGPPO (0.03) |",

@@ -301,9 +301,15 @@ def _setting(r):
 
 
 def trapped_cells(rows: list[dict], threshold: float = 0.2) -> list[dict]:
-    """The settings where PPO's trap rate is at least ``threshold``, every algorithm's beside."""
+    """The settings where PPO's trap rate is at least ``threshold``, every algorithm's beside.
+
+    Cells with one action per iteration and the batch-mean baseline are left out: their
+    advantage is 0, nothing moves, and "trapped" only describes the initial policy.
+    """
     by = {}
     for r in rows:
+        if r["actions_per_iteration"] == 1 and r["baseline"]:
+            continue
         name = r["algo"] if not r["delta"] else f"{r['algo']} ({r['delta']})"
         by.setdefault(_setting(r), {})[name] = r
     out = []

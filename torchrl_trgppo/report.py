@@ -122,8 +122,8 @@ def paper_style_metrics(curves, frames, threshold=None, share: float = 0.4) -> d
         share: the final share of training averaged (the paper's 40%).
 
     Returns:
-        ``{"timesteps_to_threshold": frames or None, "avg_return_last40": float,
-        "seeds": int}`` of the seed-averaged curve.
+        A dict of the seed-averaged curve: ``timesteps_to_threshold`` (frames, or None
+        if never reached), ``avg_return_last40`` and ``seeds``.
 
     Example:
         >>> import numpy as np
