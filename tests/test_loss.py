@@ -533,3 +533,38 @@ def test_compiles_with_fullgraph(kind):
     a, b = eager(td.clone()), compiled(td.clone())
     for key in keys:
         torch.testing.assert_close(b[key], a[key], rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "dist_class,kwargs,fast",
+    [
+        (TanhNormal, {}, True),
+        (TanhNormal, {"tanh_loc": True}, False),
+        (IndependentNormal, {}, True),
+    ],
+)
+def test_statistics_read_the_old_parameters_without_rebuilding(dist_class, kwargs, fast):
+    """The fast path for the statistics' KL gives what rebuilding the distribution gives."""
+    from torchrl_trgppo.loss import policy_kl
+    from torchrl_trgppo.modules import (
+        _gaussian_parts,
+        old_distribution,
+        stored_gaussian_params,
+    )
+
+    actor = gaussian_actor(dist_class, kwargs)
+    td = batch(actor)
+    params = stored_gaussian_params(actor, td)
+    assert (params is not None) == fast
+    loc, scale, _ = _gaussian_parts(old_distribution(actor, td))
+    if fast:
+        torch.testing.assert_close(params[0], loc)
+        torch.testing.assert_close(params[1], scale)
+    KLToClip(actor)(td)
+    perturb(actor, 0.05)
+    out = TRGClipPPOLoss(actor, critic())(td)
+    new = actor.get_dist(td.clone(False))
+    kl = policy_kl(old_distribution(actor, td), new)
+    torch.testing.assert_close(out["kl_max"], kl.max())
+    torch.testing.assert_close(out["kl_mean"], kl.mean())
+    assert out["clip_lower_min"] == td["clip_log_low"].exp().min()

@@ -20,6 +20,7 @@ from torchrl_trgppo.modules import (
     is_discrete,
     old_distribution,
     reject_composite,
+    stored_gaussian_params,
     trgppo_log_bounds,
 )
 
@@ -48,6 +49,10 @@ def policy_kl(old: D.Distribution, new: D.Distribution) -> torch.Tensor:
     if is_discrete(old):
         return D.kl_divergence(old, new)
     loc0, scale0, _ = _gaussian_parts(old)
+    return _diag_gaussian_kl(loc0, scale0, new)
+
+
+def _diag_gaussian_kl(loc0, scale0, new: D.Distribution) -> torch.Tensor:
     loc1, scale1, _ = _gaussian_parts(new)
     var_ratio = (scale0 / scale1).pow(2)
     kl = 0.5 * (var_ratio + ((loc1 - loc0) / scale1).pow(2) - 1 - var_ratio.log())
@@ -287,11 +292,13 @@ class TRGClipPPOLoss(ClipPPOLoss):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = tensordict.keys(True)
         has_bounds = self.tensor_keys.log_low in keys and self.tensor_keys.log_high in keys
-        old_dist = None
+        old_dist, old_params = None, None
         if not has_bounds:
             # computing the bounds may run the value estimator: keep the input untouched
             tensordict = tensordict.clone(False)
-        if self.log_statistics or not has_bounds:
+        elif self.log_statistics:
+            old_params = stored_gaussian_params(self.actor_network, tensordict)
+        if (self.log_statistics and old_params is None) or not has_bounds:
             try:
                 old_dist = old_distribution(self.actor_network, tensordict)
             except KeyError:
@@ -309,18 +316,26 @@ class TRGClipPPOLoss(ClipPPOLoss):
             return td_out
         with torch.no_grad():
             eps = self.clip_epsilon
-            high, low = log_high.exp(), log_low.exp()
-            td_out.set("clip_upper_mean", high.mean())
-            td_out.set("clip_upper_max", high.max())
-            td_out.set("clip_lower_mean", low.mean())
-            td_out.set("clip_lower_min", low.min())
-            wider = (log_high > torch.log1p(eps)) | (log_low < torch.log1p(-eps))
-            td_out.set("clip_wider_fraction", wider.to(high.dtype).mean())
-            if old_dist is not None and new_dist is not None:
+            if new_dist is not None and old_params is not None:
+                kl = _diag_gaussian_kl(*old_params, new_dist)
+            elif new_dist is not None and old_dist is not None:
                 kl = policy_kl(old_dist, new_dist)
             else:
                 # unbiased per-sample estimate from samples of pi_old: r - 1 - log r
                 kl = torch.expm1(log_weight) - log_weight
-            td_out.set("kl_mean", kl.mean())
-            td_out.set("kl_max", kl.max())
+            # one stacked tensor per reduction: at 64 samples each op is dispatch cost
+            stacked = torch.stack([log_high, -log_low, kl.to(log_high.dtype)])
+            means, maxes = stacked.mean(-1), stacked.amax(-1)
+            wider = (log_high > torch.log1p(eps)) | (log_low < torch.log1p(-eps))
+            td_out.update(
+                {
+                    "clip_upper_mean": log_high.exp().mean(),
+                    "clip_upper_max": maxes[0].exp(),
+                    "clip_lower_mean": log_low.exp().mean(),
+                    "clip_lower_min": (-maxes[1]).exp(),
+                    "clip_wider_fraction": wider.to(log_high.dtype).mean(),
+                    "kl_mean": means[2],
+                    "kl_max": maxes[2],
+                }
+            )
         return td_out

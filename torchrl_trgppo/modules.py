@@ -20,7 +20,7 @@ from tensordict.nn import (
 )
 from tensordict.utils import NestedKey
 from torch import distributions as D
-from torchrl.modules.distributions import TanhNormal
+from torchrl.modules.distributions import IndependentNormal, TanhNormal
 
 from torchrl_trgppo.kl2clip import (
     DELTA_SIDES,
@@ -38,6 +38,7 @@ __all__ = [
     "is_discrete",
     "old_distribution",
     "resolve_delta",
+    "stored_gaussian_params",
     "trgppo_log_bounds",
     "whiten_action",
 ]
@@ -122,6 +123,31 @@ def reject_composite(actor) -> None:
     cls = getattr(_prob_module(actor), "distribution_class", None)
     if isinstance(cls, type) and issubclass(cls, CompositeDistribution):
         raise NotImplementedError(_COMPOSITE_MSG)
+
+
+def stored_gaussian_params(actor, tensordict: TensorDictBase):
+    """``(loc, scale)`` of the old diagonal Gaussian, read from ``tensordict`` without
+    building the distribution, or None where that is not the distribution's own
+    parameterisation (any class but ``Normal``/``IndependentNormal``/``TanhNormal``, or a
+    ``TanhNormal`` with ``tanh_loc=True``, which transforms ``loc``).
+
+    Building a ``TanhNormal`` costs about as much as the rest of a minibatch's statistics;
+    the loss reads its per-state KL from these instead.
+    """
+    module = _prob_module(actor)
+    cls = getattr(module, "distribution_class", None)
+    kwargs = getattr(module, "distribution_kwargs", None) or {}
+    if cls not in (D.Normal, IndependentNormal, TanhNormal) or kwargs.get("tanh_loc", False):
+        return None
+    names = list(getattr(module, "dist_keys", []))
+    if "loc" not in names or "scale" not in names:
+        return None
+    in_keys = list(module.in_keys)
+    keys = tensordict.keys(True)
+    loc_key, scale_key = in_keys[names.index("loc")], in_keys[names.index("scale")]
+    if loc_key not in keys or scale_key not in keys:
+        return None
+    return tensordict.get(loc_key), tensordict.get(scale_key)
 
 
 def old_distribution(actor, tensordict: TensorDictBase) -> D.Distribution:
