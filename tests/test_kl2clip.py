@@ -529,3 +529,28 @@ def test_no_host_sync_without_validation():
     z = torch.randn(16, 6)
     torch.jit.trace(lambda x: discrete_log_bounds(x, 0.02, validate=False), (lp,))
     torch.jit.trace(lambda x: gaussian_log_bounds(x, 0.02, validate=False), (z,))
+
+
+def test_nan_and_out_of_range_inputs_are_never_silent():
+    """Issue 13's library findings: NaN stays NaN or raises, bad eps raises by name."""
+    nan = torch.tensor(math.nan)
+    assert torch.isnan(bernoulli_kl(nan, torch.tensor(-0.1)))
+    assert torch.isnan(bernoulli_kl(torch.tensor(-0.1), nan))
+    lp = torch.tensor([-0.5, math.nan, -0.2])
+    adv = torch.tensor([1.0, 1.0, -1.0])
+    assert torch.isnan(discrete_delta_from_epsilon(lp, adv, 0.2))
+    assert torch.isnan(discrete_delta_from_epsilon(lp.nan_to_num(-0.3), adv * math.nan, 0.2))
+    # per run: only the broken row's delta is NaN
+    rows = discrete_delta_from_epsilon(
+        torch.stack([lp.nan_to_num(-0.3), lp]), torch.stack([adv, adv]), 0.2, dim=-1
+    )
+    assert torch.isfinite(rows[0]).all() and torch.isnan(rows[1]).all()
+    with pytest.raises(ValueError, match="delta"):
+        discrete_log_bounds(lp.nan_to_num(-0.3), discrete_delta_from_epsilon(lp, adv, 0.2))
+    for eps in (1.5, -0.2, 1.0, True):
+        with pytest.raises(ValueError, match="clip_epsilon"):
+            truncate_log_bounds(torch.zeros(2), torch.zeros(2), eps)
+    with pytest.raises(ValueError, match="clip_epsilon"):
+        truncate_log_bounds(torch.zeros(2), torch.zeros(2), torch.tensor([0.1, 0.2]))
+    with pytest.raises(ValueError, match="shape"):
+        truncate_log_bounds(torch.zeros(2), torch.zeros(3), 0.2)

@@ -568,3 +568,23 @@ def test_statistics_read_the_old_parameters_without_rebuilding(dist_class, kwarg
     torch.testing.assert_close(out["kl_max"], kl.max())
     torch.testing.assert_close(out["kl_mean"], kl.mean())
     assert out["clip_lower_min"] == td["clip_log_low"].exp().min()
+
+
+def test_broken_batches_raise_by_name():
+    """NaN bounds, NaN log-probs and bad tensor deltas stop with a named error."""
+    actor = gaussian_actor(IndependentNormal)
+    td = batch(actor)
+    KLToClip(actor)(td)
+    bad = td.clone()
+    bad["clip_log_high"][3] = math.nan
+    with pytest.raises(ValueError, match=r"clip_log_low.*NaN"):
+        TRGClipPPOLoss(actor, critic())(bad)
+    nan_lp = td.exclude("clip_log_low", "clip_log_high")
+    nan_lp["action_log_prob"][0] = math.nan
+    with pytest.raises(ValueError, match="log_prob"):
+        KLToClip(actor)(nan_lp)
+    for delta in (torch.tensor(-1.0), torch.tensor([0.1, math.nan]), True):
+        with pytest.raises(ValueError, match="delta"):
+            KLToClip(actor, delta=delta)
+        with pytest.raises(ValueError, match="delta"):
+            TRGClipPPOLoss(actor, critic(), delta=delta)

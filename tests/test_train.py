@@ -188,6 +188,15 @@ def test_sigkill_and_resume_lose_at_most_one_interval(tmp_path):
         (["ppo.advantage_normalization=epoch"], "ppo.advantage_normalization"),
         (["eval.episodes=0"], "eval"),
         (["collector.kind=multisync"], "eval.every"),
+        (["algo.delta=true"], "algo.delta"),
+        (["ppo.gamma=1.5"], "ppo.gamma"),
+        (["ppo.gae_lambda=0"], "ppo.gae_lambda"),
+        (["ppo.max_grad_norm=-1"], "ppo.max_grad_norm"),
+        (["threads=0"], "threads"),
+        (["seed=abc"], "seed"),
+        (["total_frames=lots"], "total_frames"),
+        (["resume=maybe"], "resume"),
+        (["env.id=Hopper-v99"], "Hopper-v5"),
     ],
 )
 def test_bad_configuration_names_the_setting(tmp_path, overrides, setting):

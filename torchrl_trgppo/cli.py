@@ -42,6 +42,9 @@ def train(cfg) -> dict:
     except ConfigError as err:
         print(f"configuration error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
+    except (ValueError, TypeError) as err:  # a setting of the wrong kind deeper down
+        print(f"configuration error: {type(err).__name__}: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
     trainer.logger = make_logger(cfg, run_dir)
     summary = trainer.run(progress=bool(cfg.progress))
     print(json.dumps(summary, indent=2))

@@ -154,9 +154,9 @@ def bernoulli_kl(log_p: torch.Tensor, log_q: torch.Tensor) -> torch.Tensor:
     p = log_p.exp()
     log1m_p = torch.log(-torch.expm1(log_p))
     log1m_q = torch.log(-torch.expm1(log_q))
-    # 0 * log(0/..) terms are 0 by continuity
-    first = torch.where(p > 0, p * (log_p - log_q), torch.zeros_like(p))
-    second = torch.where(p < 1, -torch.expm1(log_p) * (log1m_p - log1m_q), torch.zeros_like(p))
+    # 0 * log(0/..) terms are 0 by continuity; a NaN stays NaN (never a silent 0)
+    first = torch.where(p == 0, torch.zeros_like(p), p * (log_p - log_q))
+    second = torch.where(p == 1, torch.zeros_like(p), -torch.expm1(log_p) * (log1m_p - log1m_q))
     return first + second
 
 
@@ -332,7 +332,11 @@ def discrete_delta_from_epsilon(
         bernoulli_kl(lp_minus.clamp_min(-1e30), lp_minus.clamp_min(-1e30) + log_down),
         torch.zeros_like(lp_minus),
     )
-    return torch.maximum(kl_up, kl_down).nan_to_num(0.0).clamp_min(0.0).to(log_prob.dtype)
+    delta = torch.maximum(kl_up, kl_down).nan_to_num(0.0).clamp_min(0.0)
+    # a NaN log-prob or advantage anywhere in a batch makes its delta NaN, which the bound
+    # functions reject by name (validate=True), instead of being left out of p+ / p-
+    bad = (torch.isnan(lp) | torch.isnan(adv)).any(**reduce)
+    return torch.where(bad, torch.full_like(delta, math.nan), delta).to(log_prob.dtype)
 
 
 # --------------------------------------------------------------------------------------
@@ -667,7 +671,12 @@ def truncate_log_bounds(
     Args:
         log_low: :math:`\\log l^\\delta`, any shape.
         log_high: :math:`\\log u^\\delta`, same shape.
-        clip_epsilon: PPO's :math:`\\epsilon` in (0, 1), a float or 0-d tensor.
+        clip_epsilon: PPO's :math:`\\epsilon` in [0, 1), a float (checked) or a 0-d
+            tensor (a schedule's buffer: not value-checked, which would synchronise).
+
+    Raises:
+        ValueError: ``clip_epsilon`` outside [0, 1) or not one number; ``log_high`` of
+            another shape than ``log_low``.
 
     Example:
         >>> import torch
@@ -676,6 +685,12 @@ def truncate_log_bounds(
         >>> high.exp()
         tensor([1.2000, 1.6487])
     """
+    _check_epsilon(clip_epsilon)
+    if log_low.shape != log_high.shape:
+        raise ValueError(
+            f"log_low and log_high must have one shape, got {tuple(log_low.shape)} and "
+            f"{tuple(log_high.shape)}."
+        )
     eps = torch.as_tensor(clip_epsilon, dtype=log_low.dtype, device=log_low.device)
     return (
         torch.minimum(log_low, torch.log1p(-eps)),

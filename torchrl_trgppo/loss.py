@@ -283,6 +283,11 @@ class TRGClipPPOLoss(ClipPPOLoss):
                 f"{tuple(log_low.shape)}/{tuple(log_high.shape)}, but the log-prob has shape "
                 f"{tuple(batch_shape)}; they must match (one bound per sample)."
             )
+        if self.validate and bool(torch.isnan(log_low).any() | torch.isnan(log_high).any()):
+            raise ValueError(
+                f"the TRGPPO bounds at {low_key!r}/{high_key!r} hold NaN: whatever wrote "
+                f"them (KLToClip with validate=False?) was given a broken batch."
+            )
         if not self.truncate:
             return log_low.detach(), log_high.detach()
         # idempotent for bounds KLToClip truncated with the same epsilon

@@ -269,6 +269,9 @@ def trgppo_log_bounds(
     if is_discrete(dist):
         log_low, log_high = discrete_log_bounds(log_prob, delta, validate=validate)
     else:
+        # the Gaussian bounds never read the log-prob, but a NaN there is a broken batch
+        if validate and not bool(torch.isfinite(log_prob).all()):
+            raise ValueError("log_prob (the stored sample log-probability) holds NaN or inf.")
         z = whiten_action(dist, action)
         log_low, log_high = gaussian_log_bounds(z, delta, method, validate=validate)
         if log_low.shape != log_prob.shape:
@@ -495,9 +498,13 @@ def check_trgppo_settings(delta, clip_epsilon, method, delta_side: str = "upper"
     if isinstance(delta, str):
         if delta != "auto":
             raise ValueError(f"delta must be a positive number or 'auto', got {delta!r}.")
-    elif not isinstance(delta, torch.Tensor):
+    elif isinstance(delta, torch.Tensor):
+        # checked once here, at construction, so the forward needs no host read for it
+        if not delta.is_floating_point() or not bool((torch.isfinite(delta) & (delta > 0)).all()):
+            raise ValueError(f"delta must be positive and finite everywhere, got {delta!r}.")
+    else:
         try:
-            ok = float(delta) > 0 and float(delta) < float("inf")
+            ok = not isinstance(delta, bool) and 0 < float(delta) < float("inf")
         except (TypeError, ValueError):
             ok = False
         if not ok:

@@ -82,8 +82,77 @@ class ConfigError(ValueError):
     """A configuration that cannot run; the message names the setting."""
 
 
+def _check_types(cfg) -> None:
+    """Types and ranges of the numeric and boolean settings, each named when wrong."""
+
+    def get(path):
+        node = cfg
+        for part in path.split("."):
+            node = node.get(part, None) if node is not None else None
+        return node
+
+    def integer(path, minimum):
+        v = get(path)
+        if v is None:
+            return
+        if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+            raise ConfigError(f"{path} must be an integer >= {minimum}, got {v!r}.")
+
+    def number(path, low, high, low_open=True):
+        v = get(path)
+        if v is None:
+            return
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        ok = ok and (low < v if low_open else low <= v) and v <= high
+        if not ok:
+            side = "(" if low_open else "["
+            raise ConfigError(f"{path} must lie in {side}{low}, {high}], got {v!r}.")
+
+    for path in ("seed",):
+        integer(path, 0)
+    for path in ("total_frames", "threads", "checkpoint_every", "ppo.frames_per_batch",
+                 "ppo.epochs", "ppo.minibatch_size", "collector.num_envs"):  # fmt: skip
+        integer(path, 1)
+    number("ppo.gamma", 0.0, 1.0)
+    number("ppo.gae_lambda", 0.0, 1.0)
+    number("ppo.max_grad_norm", 0.0, math.inf)
+    number("ppo.critic_coeff", 0.0, math.inf, low_open=False)
+    number("algo.entropy_coeff", 0.0, math.inf, low_open=False)
+    for path in ("resume", "progress", "compile", "ppo.anneal_lr", "ppo.clip_value",
+                 "ppo.normalize_advantage", "env.obs_norm", "env.reward_norm"):  # fmt: skip
+        v = get(path)
+        if v is not None and not isinstance(v, bool):
+            raise ConfigError(f"{path} must be true or false, got {v!r}.")
+    if isinstance(get("algo.delta"), bool):
+        raise ConfigError(f"algo.delta must be a positive number or 'auto', got {cfg.algo.delta}.")
+
+
+def _check_env_id(env_id: str) -> None:
+    """The gymnasium id must be registered; name the close matches when it is not."""
+    import difflib
+
+    import gymnasium as gym
+
+    if env_id.startswith("ALE/"):
+        try:
+            import ale_py
+
+            gym.register_envs(ale_py)
+        except ImportError:
+            raise ConfigError(
+                f"env.id={env_id} is an Atari task: install the atari extra "
+                f"(pip install -e '.[atari]')."
+            ) from None
+    if env_id not in gym.envs.registry:
+        close = difflib.get_close_matches(env_id, list(gym.envs.registry), n=3, cutoff=0.6)
+        hint = f" Did you mean {', '.join(close)}?" if close else ""
+        raise ConfigError(f"env.id={env_id} is not a registered gymnasium environment.{hint}")
+
+
 def validate_config(cfg, run_dir: Path) -> None:
     """Check everything that can be checked before an environment starts."""
+    _check_types(cfg)
+    _check_env_id(str(cfg.env.id))
     ppo, algo = cfg.ppo, cfg.algo
     if int(cfg.total_frames) <= 0:
         raise ConfigError(f"total_frames must be positive, got {cfg.total_frames}.")
