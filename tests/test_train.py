@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -275,3 +276,46 @@ def test_released_atari_variant_for_categorical_policies(tmp_path):
                    tmp_path / "t")  # fmt: skip
     assert text.kl_to_clip.delta == "auto" and text.kl_to_clip.truncate
     assert not text.anneal_bounds
+
+
+def test_a_checkpoint_knows_its_run(tmp_path):
+    """Issue 13: resume refuses another configuration by name; a new run never picks up an
+    old checkpoint; broken checkpoint files give one line."""
+    common = ["env=cartpole", "total_frames=768", *SMALL]
+    Trainer(cfg_for(*common, "algo=trgppo"), tmp_path).run(progress=False)
+    for override, name in (("algo=ppo", "algo.name"), ("total_frames=512", "total_frames"),
+                           ("protocol=paper", "protocol.name"), ("seed=1", "seed")):  # fmt: skip
+        with pytest.raises(ConfigError, match=re.escape(name)):
+            Trainer(cfg_for(*common, "algo=trgppo", override, "resume=true"), tmp_path)
+    with pytest.raises(ConfigError, match="earlier run"):
+        Trainer(cfg_for(*common, "algo=trgppo"), tmp_path)
+    assert len(rows(tmp_path / "metrics.csv")) == 3  # nothing was touched
+    for content in (b"", b"not a checkpoint", (tmp_path / "checkpoint.pt").read_bytes()[:100]):
+        (tmp_path / "checkpoint.pt").write_bytes(content)
+        with pytest.raises(ConfigError, match="not a readable checkpoint"):
+            Trainer(cfg_for(*common, "algo=trgppo", "resume=true"), tmp_path)
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "checkpoint.pt")
+    with pytest.raises(ConfigError, match="not a checkpoint of this training app"):
+        Trainer(cfg_for(*common, "algo=trgppo", "resume=true"), tmp_path)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_sigint_and_sigterm_checkpoint_and_stop_cleanly(tmp_path, signum):
+    overrides = ["env=hopper", "total_frames=20480", "checkpoint_every=10240", *SMALL]
+    cmd = [sys.executable, str(ROOT / "examples" / "train.py"), f"hydra.run.dir={tmp_path}",
+           *overrides]  # fmt: skip
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    metrics = tmp_path / "metrics.csv"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (metrics.exists() and len(rows(metrics)) >= 3):
+        time.sleep(0.2)
+    os.kill(proc.pid, signum)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err.decode()[-2000:]
+    written = len(rows(metrics))
+    saved = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert saved["iteration"] == written < 80  # the checkpoint holds every written row
+    assert "resume=true" in err.decode()
+    out = run_cli(tmp_path, *overrides, "resume=true")
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert [int(r["iteration"]) for r in rows(metrics)] == list(range(1, 81))

@@ -14,6 +14,8 @@ import json
 import math
 import os
 import random
+import signal
+import sys
 import time
 from collections import deque
 from pathlib import Path
@@ -41,9 +43,17 @@ from torchrl_trgppo.loss import TRGClipPPOLoss, policy_kl
 from torchrl_trgppo.models import build_actor_critic
 from torchrl_trgppo.modules import KLToClip, old_distribution
 
-__all__ = ["METRIC_FIELDS", "ConfigError", "Trainer", "validate_config"]
+__all__ = [
+    "METRIC_FIELDS",
+    "ConfigError",
+    "Trainer",
+    "read_checkpoint",
+    "run_configuration",
+    "validate_config",
+]
 
 CHECKPOINT = "checkpoint.pt"
+CHECKPOINT_VERSION = 2  # 2: records the run's configuration
 METRIC_FIELDS = [
     "iteration",
     "frames",
@@ -240,6 +250,83 @@ def validate_config(cfg, run_dir: Path) -> None:
             f"resume=true but the run directory {run_dir} holds no {CHECKPOINT}; start a new "
             f"run without resume, or point hydra.run.dir at the run to continue."
         )
+    if not cfg.resume and (run_dir / CHECKPOINT).is_file():
+        # a new run here would later resume from (or overwrite) the earlier run's state
+        raise ConfigError(
+            f"the run directory {run_dir} holds an earlier run's {CHECKPOINT}: continue it "
+            f"with resume=true, or start the new run in another hydra.run.dir (or delete "
+            f"that directory)."
+        )
+    if cfg.resume:
+        _check_checkpoint_matches(cfg, run_dir / CHECKPOINT)
+
+
+def run_configuration(cfg) -> dict:
+    """Every setting that changes a run's result, as plain data: what a checkpoint records.
+
+    Left out: where and how the run is watched or stopped (``stop_at_frames``, ``resume``,
+    ``progress``, ``checkpoint_every``, ``threads``, ``compile``, ``logger``).
+    """
+
+    def plain(node):
+        if hasattr(node, "items"):
+            return {str(k): plain(v) for k, v in node.items()}
+        if isinstance(node, (list, tuple)) or type(node).__name__ == "ListConfig":
+            return [plain(v) for v in node]
+        return node
+
+    out = {"seed": int(cfg.seed), "total_frames": int(cfg.total_frames)}
+    for group in ("env", "algo", "ppo", "protocol", "eval"):
+        if cfg.get(group, None) is not None:
+            out[group] = plain(cfg[group])
+    out["collector"] = {"kind": cfg.collector.kind, "num_envs": int(cfg.collector.num_envs)}
+    return out
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def read_checkpoint(path: Path) -> dict:
+    """The checkpoint at ``path``, or a ConfigError that says in one line what is wrong."""
+    try:
+        state = load_checkpoint(path)
+    except Exception as err:  # truncated, empty, not a torch file, unsafe content...
+        raise ConfigError(
+            f"{path} is not a readable checkpoint ({type(err).__name__}: "
+            f"{str(err).splitlines()[0] if str(err) else 'no detail'}); delete it to start "
+            f"over."
+        ) from None
+    if not isinstance(state, dict) or "version" not in state:
+        raise ConfigError(f"{path} is not a checkpoint of this training app.")
+    if state["version"] < CHECKPOINT_VERSION or "config" not in state:
+        raise ConfigError(
+            f"{path} was written by an older version of this app, before checkpoints recorded "
+            f"their run's configuration; it cannot be resumed safely."
+        )
+    return state
+
+
+def _check_checkpoint_matches(cfg, path: Path) -> None:
+    saved = _flatten(json.loads(read_checkpoint(path)["config"]))
+    now = _flatten(json.loads(json.dumps(run_configuration(cfg))))
+    diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+    if diff:
+        shown = ", ".join(
+            f"{k} (checkpoint {saved.get(k)!r}, now {now.get(k)!r})" for k in diff[:6]
+        )
+        more = f" and {len(diff) - 6} more" if len(diff) > 6 else ""
+        raise ConfigError(
+            f"resume=true under another configuration than the checkpoint in {path.parent} "
+            f"was written with: {shown}{more}. Resume with the run's own settings, or start "
+            f"a new run in another directory."
+        )
 
 
 _MODERN = {
@@ -416,7 +503,8 @@ class Trainer:
     # -- checkpointing --------------------------------------------------------------------
     def _state(self) -> dict:
         return {
-            "version": 1,
+            "version": CHECKPOINT_VERSION,
+            "config": json.dumps(run_configuration(self.cfg), sort_keys=True),
             "iteration": self.iteration,
             "frames": self.frames,
             "wall_time": self.wall_time,
@@ -434,7 +522,7 @@ class Trainer:
         return save_checkpoint(self._state(), self.run_dir / CHECKPOINT)
 
     def _resume(self) -> None:
-        state = load_checkpoint(self.run_dir / CHECKPOINT)
+        state = read_checkpoint(self.run_dir / CHECKPOINT)
         if state["seed"] != int(self.cfg.seed):
             raise ConfigError(
                 f"the checkpoint in {self.run_dir} was written with seed={state['seed']}, "
@@ -550,6 +638,7 @@ class Trainer:
         )
         ckpt_every = int(self.cfg.checkpoint_every)
         iterator = iter(self.collector)
+        previous = self._install_signal_handlers()
         start = time.perf_counter()
         wall_at_start, frames_at_start = self.wall_time, self.frames
         try:
@@ -622,14 +711,42 @@ class Trainer:
                 )
                 if self.frames // ckpt_every != (self.frames - data.numel()) // ckpt_every:
                     self.save()
+                if self._stop_signal is not None:
+                    break  # the safe point: the checkpoint below holds this iteration
             self.save()
         finally:
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
             bar.close()
             f.close()
             self.collector.shutdown()
             if self.evaluator is not None:
                 self.evaluator.close()
         return self.finish()
+
+    def _install_signal_handlers(self) -> dict:
+        """SIGINT/SIGTERM: finish the current iteration, checkpoint it, stop cleanly; a
+        second signal stops at once."""
+        self._stop_signal = None
+
+        def handler(signum, frame):
+            if self._stop_signal is not None:
+                raise KeyboardInterrupt
+            self._stop_signal = signum
+            print(
+                f"\n{signal.Signals(signum).name}: stopping after this iteration with a "
+                f"checkpoint in {self.run_dir} (resume=true continues)",
+                file=sys.stderr,
+                flush=True,
+            )
+
+        previous = {}
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            try:
+                previous[signum] = signal.signal(signum, handler)
+            except ValueError:  # not the main thread: leave the handlers alone
+                pass
+        return previous
 
     def finish(self) -> dict:
         """Write ``summary.json`` and the learning-curve PNG from ``metrics.csv``."""
