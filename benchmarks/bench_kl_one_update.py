@@ -65,17 +65,7 @@ def one_update(run_dir: Path, algo: str, extra: dict, seed: int) -> dict[str, fl
             group["lr"] = float(cfg.ppo.lr)
         trainer.collector.set_seed(seed)
         torch.manual_seed(seed)
-        batch = next(iter(trainer.collector))
-        if trainer.protocol["time_limit_terminal"]:
-            batch.set(("next", "terminated"), batch.get(("next", "done")).clone())
-        with torch.no_grad():
-            trainer.gae(batch)
-            if trainer.kl_to_clip is not None:
-                trainer.kl_to_clip(batch)
-            if trainer.batch_advantage_norm:
-                adv = batch.get("advantage")
-                batch.set("advantage", (adv - adv.mean()) / (adv.std() + 1e-8))
-        data = batch.reshape(-1)
+        data = trainer.prepare(next(iter(trainer.collector)))
         old = old_distribution(trainer.actor, data)
         torch.manual_seed(seed + 1)  # the same minibatch permutations for every algorithm
         trainer._update(data)

@@ -590,6 +590,23 @@ class Trainer:
         return {k: torch.stack(v).mean().item() if v else math.nan for k, v in acc.items()}
 
     @torch.no_grad()
+    def prepare(self, batch):
+        """A collected batch made ready for the update, flattened: time limits as the
+        protocol says, GAE, the TRGPPO bounds (annealed if the algorithm says so) and
+        batch-wise advantage normalisation."""
+        if self.protocol["time_limit_terminal"]:
+            batch.set(("next", "terminated"), batch.get(("next", "done")).clone())
+        self.gae(batch)
+        if self.kl_to_clip is not None:
+            if self.anneal_bounds:
+                self.kl_to_clip.anneal_factor = 1.0 - self.frames / self.total_frames
+            self.kl_to_clip(batch)
+        if self.batch_advantage_norm:
+            adv = batch.get("advantage")
+            batch.set("advantage", (adv - adv.mean()) / (adv.std() + 1e-8))
+        return batch.reshape(-1)
+
+    @torch.no_grad()
     def _policy_stats(self, data, old_dist) -> dict[str, float]:
         eps = float(self.cfg.algo.clip_epsilon)
         new_dist = self.actor.get_dist(data.clone(False))
@@ -651,18 +668,7 @@ class Trainer:
                     group["lr"] = lr
                 batch = next(iterator)
                 t1 = time.perf_counter()
-                if self.protocol["time_limit_terminal"]:
-                    batch.set(("next", "terminated"), batch.get(("next", "done")).clone())
-                with torch.no_grad():
-                    self.gae(batch)
-                    if self.kl_to_clip is not None:
-                        if self.anneal_bounds:
-                            self.kl_to_clip.anneal_factor = 1.0 - self.frames / self.total_frames
-                        self.kl_to_clip(batch)
-                    if self.batch_advantage_norm:
-                        adv = batch.get("advantage")
-                        batch.set("advantage", (adv - adv.mean()) / (adv.std() + 1e-8))
-                data = batch.reshape(-1)
+                data = self.prepare(batch)
                 old_dist = old_distribution(self.actor, data)
                 t2 = time.perf_counter()
                 losses = self._update(data)
