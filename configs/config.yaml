@@ -11,6 +11,7 @@ defaults:
   - logger: csv
 
 seed: 0
+num_seeds: 1            # train seeds seed..seed+num_seeds-1 in this process, stacked (MLP policies)
 total_frames: 1000000
 stop_at_frames: null    # end early with a checkpoint; schedules still follow total_frames
 resume: false           # continue the run in hydra.run.dir from its checkpoint
@@ -50,9 +51,9 @@ eval:
 
 hydra:
   run:
-    dir: runs/${protocol.name}/${env.name}/${algo.name}/seed${seed}
+    dir: runs/${protocol.name}/${env.name}/${algo.name}/${seed_dir:${seed},${num_seeds}}
   sweep:
     dir: runs/sweep
-    subdir: ${protocol.name}/${env.name}/${algo.name}/seed${seed}
+    subdir: ${protocol.name}/${env.name}/${algo.name}/${seed_dir:${seed},${num_seeds}}
   job:
     chdir: false

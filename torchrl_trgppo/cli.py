@@ -14,6 +14,22 @@ from pathlib import Path
 CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
 
 
+def seed_dir(seed, num_seeds) -> str:
+    """A run's directory name: ``seed<k>``, or ``seeds<k>-<k+N-1>`` for ``num_seeds=N``
+    (which then holds ``seed<k>/`` ... for each seed)."""
+    seed, n = int(seed), int(num_seeds)
+    return f"seed{seed}" if n == 1 else f"seeds{seed}-{seed + n - 1}"
+
+
+def _register_resolvers() -> None:
+    from omegaconf import OmegaConf
+
+    OmegaConf.register_new_resolver("seed_dir", seed_dir, replace=True)
+
+
+_register_resolvers()
+
+
 def make_logger(cfg, run_dir: str):
     """The TorchRL logger named by ``cfg.logger.backend`` (``none``: no extra logger)."""
     backend = cfg.logger.backend
@@ -21,7 +37,7 @@ def make_logger(cfg, run_dir: str):
         return None
     from torchrl.record.loggers import get_logger
 
-    name = f"{cfg.env.name}-{cfg.algo.name}-seed{cfg.seed}"
+    name = f"{cfg.env.name}-{cfg.algo.name}-{seed_dir(cfg.seed, cfg.get('num_seeds', 1))}"
     kwargs = {}
     if backend == "wandb":
         kwargs = {"project": cfg.logger.project, "offline": cfg.logger.wandb_mode == "offline"}

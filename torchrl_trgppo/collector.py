@@ -43,20 +43,33 @@ def _split_actor(actor):
 
 
 class GymCollector(BaseCollector):
-    """Collects ``frames_per_batch`` steps per iteration from ``num_envs`` gymnasium envs.
+    """Collects ``frames_per_batch`` steps per iteration from gymnasium envs.
+
+    Actions are drawn from the actor's own distribution: ``loc + scale * noise`` for an
+    unsquashed diagonal Gaussian (``Normal``, ``IndependentNormal``), a categorical draw
+    for ``Categorical``; any other distribution (``TanhNormal``, ...) is refused, use
+    :class:`TorchRLCollector` for those.
 
     Args:
-        env_fns: one callable per environment returning a (seeded) gymnasium env.
+        env_fns: one callable per environment returning a (seeded) gymnasium env; with
+            ``num_seeds`` the first ``len(env_fns) // num_seeds`` belong to seed 0, and so on.
         actor: a ``ProbabilisticActor`` whose network reads ``"observation"`` and writes
-            the distribution parameters (``loc``/``scale`` for a diagonal Gaussian,
-            ``logits`` for a categorical policy).
+            the distribution parameters (``loc``/``scale`` or ``logits``).
         frames_per_batch: steps per yielded batch, over all environments.
         total_frames: the collector stops after this many frames (``-1``: never).
-        seed: environment ``i`` is reset with ``seed + i`` the first time.
+        seed: environment ``i`` is reset with ``seed + i`` the first time (with
+            ``num_seeds``: ``seeds[k] + i`` for the ``i``-th environment of seed ``k``).
+        num_seeds: ``None`` (one run) or the number of independent runs whose
+            environments these are, for an actor with a leading seed dimension
+            (:func:`~torchrl_trgppo.models.build_seed_actor_critic`).
+        generators: with ``num_seeds``, one ``torch.Generator`` per seed for its action
+            noise (without: the global generator).
+        seeds: with ``num_seeds``, the seeds' first reset seeds (default ``seed + k``).
 
     Yields:
-        TensorDicts of batch shape ``[num_envs, frames_per_batch // num_envs]`` (time last),
-        with ``("next", "episode_return")``, the raw running return of the episode.
+        TensorDicts of batch shape ``[num_envs, steps]`` (time last), or
+        ``[num_seeds, envs_per_seed, steps]`` with ``num_seeds``, with
+        ``("next", "episode_return")``, the raw running return of the episode.
     """
 
     def __init__(
@@ -66,6 +79,9 @@ class GymCollector(BaseCollector):
         frames_per_batch: int,
         total_frames: int = -1,
         seed: int = 0,
+        num_seeds: int | None = None,
+        generators: list[torch.Generator] | None = None,
+        seeds: list[int] | None = None,
     ):
         super().__init__()
         if frames_per_batch % len(env_fns):
@@ -73,21 +89,41 @@ class GymCollector(BaseCollector):
                 f"frames_per_batch ({frames_per_batch}) must be a multiple of the number of "
                 f"environments ({len(env_fns)})."
             )
+        n_seeds = 1 if num_seeds is None else int(num_seeds)
+        if len(env_fns) % n_seeds:
+            raise ValueError(
+                f"num_seeds ({num_seeds}) must divide the number of environments ({len(env_fns)})."
+            )
+        if generators is not None and len(generators) != n_seeds:
+            raise ValueError(f"generators: need one per seed ({n_seeds}), got {len(generators)}.")
+        self.num_seeds = num_seeds
+        self.generators = generators
+        self._net, self._prob = _split_actor(actor)
+        cls = self._prob.distribution_class
+        name = getattr(cls, "__name__", str(cls))
+        if name not in ("Normal", "IndependentNormal", "Categorical"):
+            raise TypeError(
+                f"GymCollector samples unsquashed Gaussian (Normal, IndependentNormal) and "
+                f"Categorical policies itself; this actor's distribution is {name}: use "
+                f"TorchRLCollector (collector.kind=torchrl), which samples from it."
+            )
         self.envs = [fn() for fn in env_fns]
         self.actor = actor
-        self._net, self._prob = _split_actor(actor)
         self.frames_per_batch = frames_per_batch
         self.total_frames = total_frames
         self.frames = 0
-        self._seed = seed
+        self._seeds = list(seeds) if seeds is not None else [seed + k for k in range(n_seeds)]
         self._obs = None
         space = self.envs[0].action_space
         self.discrete = isinstance(space, gym.spaces.Discrete)
         self._param_keys = list(self._net.out_keys)
 
     # -- BaseCollector interface ---------------------------------------------------------
-    def set_seed(self, seed: int, static_seed: bool = False) -> int:
-        self._seed = seed
+    def set_seed(self, seed: int | list[int], static_seed: bool = False) -> int:
+        """Restart the episodes at the next batch, resetting with ``seed`` (one per seed
+        with ``num_seeds``, or an int for seed 0, the others following it)."""
+        seeds = list(seed) if isinstance(seed, (list, tuple)) else None
+        self._seeds = seeds or [int(seed) + k for k in range(len(self._seeds))]
         self._obs = None
         return seed
 
@@ -108,6 +144,12 @@ class GymCollector(BaseCollector):
             yield batch
 
     # -- collection ----------------------------------------------------------------------
+    @property
+    def _lead(self) -> tuple[int, ...]:
+        # the network's leading dims for the stacked observations
+        n = len(self.envs)
+        return (n,) if self.num_seeds is None else (self.num_seeds, n // self.num_seeds)
+
     def _policy_fn(self):
         # A traced copy of the network shares its parameters and skips nn.Module's
         # per-call overhead, about a third of the per-step cost of a 64-unit MLP.
@@ -115,6 +157,7 @@ class GymCollector(BaseCollector):
             module = self._net.module
             obs = torch.from_numpy(self._obs)
             obs = obs.float() if obs.is_floating_point() else obs
+            obs = obs.reshape(*self._lead, *obs.shape[1:])
             try:
                 with torch.no_grad():
                     self._traced = torch.jit.trace(module, obs, check_trace=False)
@@ -123,11 +166,30 @@ class GymCollector(BaseCollector):
         return self._traced
 
     def _reset(self):
+        per_seed = len(self.envs) // len(self._seeds)
         obs = []
         for i, env in enumerate(self.envs):
-            o, _ = env.reset(seed=self._seed + i)
+            o, _ = env.reset(seed=self._seeds[i // per_seed] + i % per_seed)
             obs.append(o)
         self._obs = np.stack(obs)
+
+    def _sample(self, out: tuple[torch.Tensor, ...]) -> torch.Tensor:
+        """Actions for the network's outputs, each seed's noise from its own generator."""
+        gens = self.generators
+        if self.discrete:
+            probs = torch.softmax(out[0], -1)
+            if gens is None:
+                return torch.multinomial(probs.reshape(-1, probs.shape[-1]), 1).reshape(
+                    probs.shape[:-1]
+                )
+            return torch.stack(
+                [torch.multinomial(p, 1, generator=g).squeeze(-1) for p, g in zip(probs, gens)]
+            )
+        loc, scale = out[0], out[1]
+        if gens is None:
+            return loc + scale * torch.randn_like(loc)
+        noise = torch.stack([torch.randn(loc.shape[1:], generator=g) for g in gens])
+        return loc + scale * noise
 
     @torch.no_grad()
     def rollout(self) -> TensorDictBase:
@@ -135,6 +197,7 @@ class GymCollector(BaseCollector):
         if self._obs is None:
             self._reset()
         n, steps = len(self.envs), self.frames_per_batch // len(self.envs)
+        lead = self._lead
         obs_buf = np.empty((n, steps, *self._obs.shape[1:]), dtype=self._obs.dtype)
         next_buf = np.empty_like(obs_buf)
         reward = np.empty((n, steps, 1), dtype=np.float32)
@@ -150,19 +213,18 @@ class GymCollector(BaseCollector):
             obs_t = torch.from_numpy(obs)
             if obs_t.is_floating_point():  # MuJoCo gives float64; Atari frames stay uint8
                 obs_t = obs_t.float()
-            out = module(obs_t)
+            out = module(obs_t.reshape(*lead, *obs_t.shape[1:]))
             out = out if isinstance(out, tuple) else (out,)
-            if self.discrete:
-                action = torch.multinomial(torch.softmax(out[0], -1), 1).squeeze(-1)
-            else:
-                action = out[0] + out[1] * torch.randn_like(out[0])
+            action = self._sample(out)
+            action = action.reshape(n) if self.discrete else action.reshape(n, action.shape[-1])
             if params is None:  # shapes known after the first forward
-                params = [torch.empty(n, steps, *v.shape[1:], dtype=v.dtype) for v in out]
+                params = [torch.empty(n, steps, *v.shape[len(lead) :], dtype=v.dtype) for v in out]
                 actions = torch.empty(n, steps, *action.shape[1:], dtype=action.dtype)
             for buf, v in zip(params, out):
-                buf[:, t] = v
+                buf[:, t] = v.reshape(n, *v.shape[len(lead) :])
             actions[:, t] = action
             action_np = action.numpy()
+            next_obs = np.empty_like(obs)
             for i, env in enumerate(envs):
                 o, r, term, trunc, info = env.step(action_np[i])
                 reward[i, t, 0] = r
@@ -172,13 +234,8 @@ class GymCollector(BaseCollector):
                 next_buf[i, t] = o
                 if term or trunc:
                     o, _ = env.reset()
-                obs_buf_next = o
-                if n == 1:
-                    obs = obs_buf_next[None]
-                else:
-                    if i == 0:
-                        obs = np.empty_like(self._obs)
-                    obs[i] = obs_buf_next
+                next_obs[i] = o
+            obs = next_obs
         self._obs = obs
 
         td = TensorDict(
@@ -200,6 +257,8 @@ class GymCollector(BaseCollector):
         if td["observation"].is_floating_point():
             td["observation"] = td["observation"].float()
             td["next", "observation"] = td["next", "observation"].float()
+        if self.num_seeds is not None:
+            td = td.reshape(*lead, steps)
         # log-probs batch-wise from the stored parameters, with TorchRL's own distribution
         td[self._prob.log_prob_key] = self._prob.get_dist(td).log_prob(td["action"])
         return td

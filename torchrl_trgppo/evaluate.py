@@ -21,46 +21,60 @@ __all__ = ["Evaluator"]
 
 
 class Evaluator:
-    """Plays ``episodes`` episodes with the policy's mode on its own environment.
+    """Plays ``episodes`` episodes with the policy's mode, one environment per seed.
+
+    The seeds' environments step side by side, so one forward of an actor with a leading
+    seed dimension serves them all; each keeps its own episode until it ends.
 
     Args:
         spec: the task.
         actor: the training run's ``ProbabilisticActor`` (its network reads
-            ``"observation"`` and returns ``loc``/``scale`` or ``logits``).
-        train_env: a training environment whose observation statistics the evaluation
-            reads (never updates).
-        seed: episode ``k`` of evaluation ``i`` is reset with ``seed + 1000 i + k``, so the
-            evaluations do not depend on how often the run was resumed.
+            ``"observation"`` of shape ``[N, ...]`` and returns ``loc``/``scale`` or
+            ``logits``).
+        train_envs: one training environment per seed whose observation statistics that
+            seed's evaluation reads (never updates).
+        seeds: episode ``k`` of evaluation ``i`` of seed ``j`` is reset with
+            ``seeds[j] + 1000 i + k``, so the evaluations do not depend on how often the
+            run was resumed.
         episodes: episodes per evaluation.
     """
 
-    def __init__(self, spec: EnvSpec, actor, train_env, seed: int, episodes: int = 1):
-        self.env = make_gym_env(spec, seed)
-        frozen_normalization_view(self.env, train_env)
+    def __init__(self, spec: EnvSpec, actor, train_envs: list, seeds: list[int], episodes: int = 1):
+        if len(train_envs) != len(seeds):
+            raise ValueError(f"one seed per training env: {len(train_envs)} and {len(seeds)}.")
+        self.envs = [make_gym_env(spec, seed) for seed in seeds]
+        for env, train_env in zip(self.envs, train_envs):
+            frozen_normalization_view(env, train_env)
         self.net, _ = _split_actor(actor)
-        self.seed = seed
+        self.seeds = list(seeds)
         self.episodes = episodes
-        self.discrete = not hasattr(self.env.action_space, "low")
+        self.discrete = not hasattr(self.envs[0].action_space, "low")
 
     @torch.no_grad()
-    def __call__(self, index: int) -> float:
-        """The mean raw return of the evaluation episodes of evaluation ``index``."""
+    def __call__(self, index: int) -> list[float]:
+        """Each seed's mean raw return over the episodes of evaluation ``index``."""
         module = self.net.module
-        returns = []
+        n = len(self.envs)
+        returns = [[] for _ in range(n)]
         for k in range(self.episodes):
-            obs, _ = self.env.reset(seed=self.seed + 1000 * index + k)
-            done, info = False, {}
-            while not done:
-                obs_t = torch.from_numpy(np.asarray(obs))
+            obs = [env.reset(seed=s + 1000 * index + k)[0] for env, s in zip(self.envs, self.seeds)]
+            running = [True] * n
+            while any(running):
+                obs_t = torch.from_numpy(np.stack(obs))
                 obs_t = obs_t.float() if obs_t.is_floating_point() else obs_t
-                out = module(obs_t[None])
+                out = module(obs_t)
                 head = out[0] if isinstance(out, tuple) else out
                 # the mode: loc of the Gaussian, the most likely action of a categorical
-                action = head.argmax(-1) if self.discrete else head
-                obs, _, terminated, truncated, info = self.env.step(action[0].numpy())
-                done = terminated or truncated
-            returns.append(float(info.get("raw_return", math.nan)))
-        return float(np.mean(returns))
+                actions = (head.argmax(-1) if self.discrete else head).numpy()
+                for j, env in enumerate(self.envs):
+                    if not running[j]:
+                        continue
+                    obs[j], _, terminated, truncated, info = env.step(actions[j])
+                    if terminated or truncated:
+                        running[j] = False
+                        returns[j].append(float(info.get("raw_return", math.nan)))
+        return [float(np.mean(r)) for r in returns]
 
     def close(self) -> None:
-        self.env.close()
+        for env in self.envs:
+            env.close()

@@ -15,6 +15,7 @@ from torchrl_trgppo.kl2clip import truncate_log_bounds
 from torchrl_trgppo.modules import (
     _gaussian_parts,
     _prob_module,
+    check_seed_dims,
     check_trgppo_settings,
     default_truncate,
     is_discrete,
@@ -117,6 +118,11 @@ class TRGClipPPOLoss(ClipPPOLoss):
         validate (bool): check the bound inputs for NaN/infinite values. Defaults to True.
         log_statistics (bool): add the clipping-range and KL statistics to the output.
             Defaults to True; a trainer that computes them once per batch turns it off.
+        seed_dims (int): leading batch dimensions that index independent runs (an actor
+            with a leading seed dimension): bounds the loss computes itself apply the
+            per-batch discrete rule per run, as :class:`~torchrl_trgppo.KLToClip` does.
+            Pair it with ``normalize_advantage_exclude_dims=(0,)`` so the advantage is
+            normalised per run too. Defaults to 0.
         **kwargs: every other ``ClipPPOLoss`` argument.
 
     Example:
@@ -170,6 +176,7 @@ class TRGClipPPOLoss(ClipPPOLoss):
         anneal_factor: float = 1.0,
         validate: bool = True,
         log_statistics: bool = True,
+        seed_dims: int = 0,
         **kwargs,
     ):
         check_trgppo_settings(delta, clip_epsilon, method, delta_side)
@@ -192,6 +199,7 @@ class TRGClipPPOLoss(ClipPPOLoss):
         self.truncate = default_truncate(method, truncate)
         self.anneal_factor = float(anneal_factor)
         self.validate = validate
+        self.seed_dims = check_seed_dims(seed_dims)
 
     @property
     def _clip_bounds(self):
@@ -275,6 +283,7 @@ class TRGClipPPOLoss(ClipPPOLoss):
                 delta_side=self.delta_side,
                 truncate=self.truncate,
                 anneal_factor=self.anneal_factor,
+                seed_dims=self.seed_dims,
             )
         batch_shape = tensordict.get(self.tensor_keys.sample_log_prob).shape
         if log_low.shape != batch_shape or log_high.shape != batch_shape:

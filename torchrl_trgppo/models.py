@@ -4,6 +4,11 @@ MuJoCo / classic control: separate two-layer tanh MLPs (64 units by default), or
 initialisation (gain sqrt(2), 0.01 for the policy head, 1 for the value head), and for
 continuous actions an unsquashed diagonal Gaussian with a state-independent log-std
 initialised at 0. Atari: the Nature CNN trunk shared by a policy and a value head.
+
+:func:`build_seed_actor_critic` stacks ``N`` such networks, each initialised exactly as a
+run of its own seed would be, into one actor and one critic whose parameters carry a
+leading seed dimension: every forward is one batched matrix product per layer
+(``torch.baddbmm``) for all seeds, and each seed's outputs depend on its own weights only.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
 from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
-__all__ = ["build_actor_critic"]
+__all__ = ["SeedMLP", "SeedNormalScale", "build_actor_critic", "build_seed_actor_critic"]
 
 
 def _ortho(layer: nn.Module, gain: float) -> nn.Module:
@@ -113,3 +118,125 @@ def build_actor_critic(
         )
     critic = ValueOperator(value_net, in_keys=["observation"])
     return actor, critic
+
+
+class SeedMLP(nn.Module):
+    """``N`` MLPs with the same layout, one per seed, evaluated as one batched product.
+
+    Input ``[N, *batch, in]``, output ``[N, *batch, out]``: row ``k`` goes through network
+    ``k`` only. ``torch.func.vmap`` over ``functional_call`` and
+    ``tensordict.nn.EnsembleModule`` do the same; at 64 units and one thread a
+    ``baddbmm`` per layer measured fastest (issue 12) and stays traceable by
+    ``torch.jit.trace`` and ``torch.compile``.
+
+    Args:
+        nets: one ``nn.Sequential`` of ``Linear`` and activation layers per seed, all of
+            the same layout; their current weights are copied (stacked).
+    """
+
+    def __init__(self, nets: list[nn.Sequential]):
+        super().__init__()
+        layouts = {tuple(type(m).__name__ for m in net) for net in nets}
+        if len(layouts) != 1:
+            raise ValueError(f"SeedMLP needs networks of one layout, got {sorted(layouts)}.")
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        self.acts: list[str] = []
+        for layers in zip(*nets):
+            if isinstance(layers[0], nn.Linear):
+                self.weights.append(
+                    nn.Parameter(torch.stack([m.weight.detach().t() for m in layers]))
+                )
+                self.biases.append(
+                    nn.Parameter(torch.stack([m.bias.detach()[None] for m in layers]))
+                )
+                self.acts.append("linear")
+            elif isinstance(layers[0], (nn.Tanh, nn.ReLU)):
+                self.acts.append(type(layers[0]).__name__.lower())
+            else:
+                raise TypeError(f"SeedMLP supports Linear, Tanh and ReLU layers, got {layers[0]}.")
+        self.num_seeds = len(nets)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        lead = x.shape[:-1]
+        x = x.reshape(self.num_seeds, -1, x.shape[-1])
+        i = 0
+        for act in self.acts:
+            if act == "linear":
+                x = torch.baddbmm(self.biases[i], x, self.weights[i])
+                i += 1
+            elif act == "tanh":
+                x = torch.tanh(x)
+            else:
+                x = torch.relu(x)
+        return x.reshape(*lead, x.shape[-1])
+
+
+class SeedNormalScale(nn.Module):
+    """Per-seed state-independent Gaussian scale: ``AddStateIndependentNormalScale`` with a
+    leading seed dimension (``exp`` mapping, clamped below at ``scale_lb``).
+
+    Args:
+        log_scale: ``[N, d]`` initial log-scales.
+        scale_lb: the lower bound of the scale.
+    """
+
+    def __init__(self, log_scale: torch.Tensor, scale_lb: float = 1e-6):
+        super().__init__()
+        self.log_scale = nn.Parameter(log_scale.detach().clone())
+        self.scale_lb = scale_lb
+
+    def forward(self, loc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        n, d = self.log_scale.shape
+        log_scale = self.log_scale.reshape(n, *([1] * (loc.ndim - 2)), d)
+        return loc, log_scale.expand_as(loc).exp().clamp_min(self.scale_lb)
+
+
+def build_seed_actor_critic(
+    seeds: list[int],
+    obs_shape: tuple[int, ...],
+    action_space,
+    hidden: list[int] = (64, 64),
+    log_std_init: float = 0.0,
+):
+    """One actor and one critic for ``len(seeds)`` independent runs (MLP policies).
+
+    Network ``k`` is initialised exactly as :func:`build_actor_critic` initialises it
+    after ``torch.manual_seed(seeds[k])``, so seed ``k`` of a batch starts where a run of
+    that seed alone starts.
+
+    Returns:
+        ``(actor, critic, generators)``: the actor reads ``"observation"`` of batch shape
+        ``[N, ...]`` and writes the distribution parameters (``loc``/``scale`` or
+        ``logits``) and samples as :func:`build_actor_critic`'s does; ``generators[k]`` is
+        a ``torch.Generator`` in the state the global generator of a solo run of
+        ``seeds[k]`` is in after building its networks (it draws that run's action noise
+        and minibatches).
+    """
+    actors, critics, generators = [], [], []
+    for seed in seeds:
+        torch.manual_seed(int(seed))
+        actor, critic = build_actor_critic(obs_shape, action_space, hidden, False, log_std_init)
+        g = torch.Generator()
+        g.set_state(torch.get_rng_state())
+        actors.append(actor)
+        critics.append(critic)
+        generators.append(g)
+    discrete = not hasattr(action_space, "low")
+    policy = SeedMLP(
+        [a.module[0].module[0] if not discrete else a.module[0].module for a in actors]
+    )
+    if discrete:
+        module = TensorDictModule(policy, ["observation"], ["logits"])
+        dist = dict(distribution_class=torch.distributions.Categorical)
+    else:
+        scales = torch.stack([a.module[0].module[1].state_independent_scale for a in actors])
+        module = TensorDictModule(
+            nn.Sequential(policy, SeedNormalScale(scales, scale_lb=1e-6)),
+            ["observation"],
+            ["loc", "scale"],
+        )
+        dist = dict(distribution_class=IndependentNormal)
+    actor = ProbabilisticActor(module, list(module.out_keys), return_log_prob=True, **dist)
+    critic = ValueOperator(SeedMLP([c.module for c in critics]), in_keys=["observation"])
+    return actor, critic, generators

@@ -184,6 +184,7 @@ def resolve_delta(
     log_prob: torch.Tensor | None = None,
     advantage: torch.Tensor | None = None,
     delta_side: str = "upper",
+    seed_dims: int = 0,
 ):
     """The numeric delta for ``delta="auto"`` (the paper's epsilon-matched rules) or as given.
 
@@ -192,6 +193,10 @@ def resolve_delta(
     on ``delta_side`` (default ``"upper"``, ``u(0) = 1 + eps``, the side the authors
     chose), for ``KL(old || new)`` with ``method="exact"``/``"isotropic"`` and with the
     released code's formula for its reverse divergence with ``method="reference"``.
+
+    ``seed_dims``: the number of leading batch dimensions that index independent runs
+    (seeds); the per-batch discrete rule is then applied within each run, and the delta
+    returned is shaped to broadcast against ``log_prob``.
     """
     if not (isinstance(delta, str) and delta == "auto"):
         return delta
@@ -202,7 +207,13 @@ def resolve_delta(
                 "which needs the advantage: run the value estimator (GAE) before "
                 "KLToClip, or set a numeric delta."
             )
-        return discrete_delta_from_epsilon(log_prob, advantage, clip_epsilon)
+        if not seed_dims:
+            return discrete_delta_from_epsilon(log_prob, advantage, clip_epsilon)
+        runs = log_prob.shape[:seed_dims]
+        per_run = discrete_delta_from_epsilon(
+            log_prob.reshape(*runs, -1), advantage.reshape(*runs, -1), clip_epsilon, dim=-1
+        )
+        return per_run.reshape(*runs, *([1] * (log_prob.ndim - seed_dims)))
     action_dim = dist.event_shape[-1] if len(dist.event_shape) else dist.batch_shape[-1]
     rule = "reference" if method == "reference" else "consistent"
     delta = gaussian_delta_from_epsilon(clip_epsilon, int(action_dim), delta_side, rule)
@@ -237,6 +248,7 @@ def trgppo_log_bounds(
     delta_side: str = "upper",
     truncate: bool = True,
     anneal_factor: float = 1.0,
+    seed_dims: int = 0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """TRGPPO log clipping range (Eq. 3, and its truncation) for stored samples.
 
@@ -253,6 +265,9 @@ def trgppo_log_bounds(
         truncate: apply the paper's truncation to PPO's range (the released code does not).
         anneal_factor: shrink the range towards 1 by this factor in ratio space (the
             released code's Atari runs pass the remaining share of training).
+        seed_dims: leading dimensions of ``B`` that index independent runs (seeds): the
+            per-batch rule of ``delta="auto"`` for categorical policies is applied within
+            each run; everything else is per sample already.
 
     Returns:
         ``(log_low, log_high)`` of shape ``B``.
@@ -265,7 +280,9 @@ def trgppo_log_bounds(
         # reading a CPU tensor synchronises nothing and saves a dozen tensor ops; on an
         # accelerator, or compiled, ClipPPOLoss's scheduled buffer stays a tensor
         clip_epsilon = float(clip_epsilon)
-    delta = resolve_delta(delta, dist, clip_epsilon, method, log_prob, advantage, delta_side)
+    delta = resolve_delta(
+        delta, dist, clip_epsilon, method, log_prob, advantage, delta_side, seed_dims
+    )
     if is_discrete(dist):
         log_low, log_high = discrete_log_bounds(log_prob, delta, validate=validate)
     else:
@@ -337,6 +354,11 @@ class KLToClip(TensorDictModuleBase):
             ``u <- 1 + (u-1) f``; the released code's Atari runs set the remaining share of
             training before each batch. Defaults to 1 (no annealing). A plain attribute.
         validate (bool): check the inputs for NaN/infinite values. Defaults to ``True``.
+        seed_dims (int): leading batch dimensions that index independent runs, as for an
+            actor with a leading seed dimension
+            (:func:`~torchrl_trgppo.models.build_seed_actor_critic`): each run's samples
+            get the bounds they would get alone (the per-batch discrete rule of
+            ``delta="auto"`` is applied per run). Defaults to 0.
 
     Keys (change with :meth:`set_keys`): ``action`` ("action"), ``sample_log_prob``
     (the actor's log-prob key), ``advantage`` ("advantage"), and the outputs
@@ -396,6 +418,7 @@ class KLToClip(TensorDictModuleBase):
         truncate: bool | None = None,
         anneal_factor: float = 1.0,
         validate: bool = True,
+        seed_dims: int = 0,
     ):
         super().__init__()
         self._prob_module = _prob_module(actor_network)
@@ -413,6 +436,7 @@ class KLToClip(TensorDictModuleBase):
         self.truncate = default_truncate(method, truncate)
         self.anneal_factor = float(anneal_factor)
         self.validate = validate
+        self.seed_dims = check_seed_dims(seed_dims)
         self.tensor_keys = self._AcceptedKeys()
         keys = {}
         try:
@@ -478,6 +502,7 @@ class KLToClip(TensorDictModuleBase):
             delta_side=self.delta_side,
             truncate=self.truncate,
             anneal_factor=self.anneal_factor,
+            seed_dims=self.seed_dims,
         )
         tensordict.set(self.tensor_keys.log_low, log_low)
         tensordict.set(self.tensor_keys.log_high, log_high)
@@ -491,6 +516,13 @@ def default_truncate(method: str, truncate: bool | None) -> bool:
     if not isinstance(truncate, bool):
         raise ValueError(f"truncate must be True, False or None, got {truncate!r}.")
     return truncate
+
+
+def check_seed_dims(seed_dims) -> int:
+    """``seed_dims`` must be a non-negative integer."""
+    if isinstance(seed_dims, bool) or not isinstance(seed_dims, int) or seed_dims < 0:
+        raise ValueError(f"seed_dims must be a non-negative integer, got {seed_dims!r}.")
+    return seed_dims
 
 
 def check_trgppo_settings(delta, clip_epsilon, method, delta_side: str = "upper") -> None:

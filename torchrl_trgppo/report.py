@@ -229,8 +229,9 @@ PROTOCOLS = ("modern", "paper")
 
 def _run_identity(run_dir: Path) -> dict | None:
     summary = run_dir / "summary.json"
-    if (run_dir / ".hydra").is_dir() and not summary.is_file():
-        return None  # a run still in progress
+    launched = (run_dir / ".hydra").is_dir() or (run_dir.parent / ".hydra").is_dir()
+    if launched and not summary.is_file():
+        return None  # a run (or a seed of a num_seeds run) still in progress
     if summary.is_file():
         s = json.loads(summary.read_text())
         if not s.get("complete", True):

@@ -1,0 +1,146 @@
+"""Seeds batched in one process against one seed per process, on HalfCheetah-v5.
+
+Runs, each a fresh process timed from start to exit (imports and environment creation
+included), one thread each, interleaved over ``--repeats`` rounds:
+
+* ``examples/train.py num_seeds=1`` (one seed, the solo run);
+* ``examples/train.py num_seeds=N`` (``--seeds``, default 10, stacked in one process);
+* Stable-Baselines3 PPO with the same settings (``bench_throughput.py``'s script), one
+  seed, when stable-baselines3 is installed (``pip install -e ".[bench]"``).
+
+Prints the aggregate frames/s of each, the ratio batched / solo (the issue's target: at
+least 4x, bar 3x) and solo / SB3. Then, from the batched run's ``metrics.csv``, where
+its time goes (collection, preparation: GAE and bounds, update), and a collection-only
+comparison of this project's ``GymCollector`` against TorchRL's ``Collector`` over a
+``SerialEnv`` of the same N environments, with the same stacked actor.
+
+    python benchmarks/bench_seeds.py --frames 40960 --seeds 10 --repeats 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from bench_throughput import SB3_SCRIPT  # noqa: E402
+
+
+def timed(cmd) -> float:
+    start = time.perf_counter()
+    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    elapsed = time.perf_counter() - start
+    if out.returncode:
+        sys.exit(f"{cmd[:4]} failed:\n{out.stderr[-3000:]}")
+    return elapsed
+
+
+def train_cmd(algo: str, frames: int, seeds: int, run_dir: Path) -> list[str]:
+    return [sys.executable, str(ROOT / "examples" / "train.py"), "env=halfcheetah",
+            f"algo={algo}", f"total_frames={frames}", f"num_seeds={seeds}", "threads=1",
+            "logger=none", "progress=false", "eval.every=0",
+            f"hydra.run.dir={run_dir}"]  # fmt: skip
+
+
+def time_split(run_dir: Path) -> dict[str, float]:
+    with open(run_dir / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))[1:]  # the first iteration carries the tracing
+    return {k: sum(float(r[k]) for r in rows) for k in ("collect_s", "prepare_s", "update_s")}
+
+
+def collection_only(n: int, steps: int) -> tuple[float, float]:
+    """Frames/s of GymCollector and of TorchRL's Collector over a SerialEnv, N envs."""
+    import torch
+    from torchrl.collectors import Collector
+    from torchrl.envs import SerialEnv
+
+    from torchrl_trgppo.collector import GymCollector, make_torchrl_env
+    from torchrl_trgppo.envs import EnvSpec, make_gym_env
+    from torchrl_trgppo.models import build_seed_actor_critic
+
+    torch.set_num_threads(1)
+    spec = EnvSpec(id="HalfCheetah-v5", kind="mujoco", threshold=None)
+    probe = make_gym_env(spec, 0)
+    actor, _, gens = build_seed_actor_critic(
+        list(range(n)), probe.observation_space.shape, probe.action_space
+    )
+    fast = GymCollector([lambda s=s: make_gym_env(spec, s) for s in range(n)], actor,
+                        steps * n, num_seeds=n, generators=gens)  # fmt: skip
+    fast.rollout()  # tracing
+    t = time.perf_counter()
+    fast.rollout()
+    fast_fps = steps * n / (time.perf_counter() - t)
+    envs = [make_torchrl_env(spec, s) for s in range(n)]
+    env = SerialEnv(n, [lambda e=e: e for e in envs])
+    coll = Collector(env, actor, frames_per_batch=steps * n, total_frames=-1)
+    it = iter(coll)
+    next(it)
+    t = time.perf_counter()
+    next(it)
+    torchrl_fps = steps * n / (time.perf_counter() - t)
+    coll.shutdown()
+    return fast_fps, torchrl_fps
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=40960, help="frames per seed")
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--algo", default="trgppo")
+    parser.add_argument("--no-sb3", action="store_true")
+    args = parser.parse_args()
+    try:
+        import stable_baselines3  # noqa: F401
+
+        sb3 = not args.no_sb3
+    except ImportError:
+        sb3 = False
+    times = {"solo": [], "batched": [], "sb3": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.repeats):
+            times["solo"].append(timed(train_cmd(args.algo, args.frames, 1, Path(tmp, f"s{r}"))))
+            batched_dir = Path(tmp, f"b{r}")
+            times["batched"].append(
+                timed(train_cmd(args.algo, args.frames, args.seeds, batched_dir))
+            )
+            if sb3:
+                times["sb3"].append(timed([sys.executable, "-c", SB3_SCRIPT, str(args.frames)]))
+        split = time_split(batched_dir / f"seed{args.seeds - 1}")
+        solo_split = time_split(Path(tmp, f"s{args.repeats - 1}"))
+    fps = {
+        "solo": args.frames / statistics.median(times["solo"]),
+        "batched": args.frames * args.seeds / statistics.median(times["batched"]),
+    }
+    if sb3:
+        fps["sb3"] = args.frames / statistics.median(times["sb3"])
+    print(f"HalfCheetah-v5, {args.algo}, {args.frames} frames per seed, one thread, whole "
+          f"processes, median of {args.repeats}")  # fmt: skip
+    print("| run | frames/s (all seeds) | ratio |")
+    print("|---|---|---|")
+    print(f"| one seed | {fps['solo']:.0f} | 1.00 |")
+    print(f"| num_seeds={args.seeds} | {fps['batched']:.0f} | {fps['batched'] / fps['solo']:.2f} "
+          f"(target >= 4, bar 3) |")  # fmt: skip
+    if sb3:
+        print(f"| Stable-Baselines3 PPO, one seed | {fps['sb3']:.0f} | "
+              f"solo / SB3 = {fps['solo'] / fps['sb3']:.2f} (goal 2) |")  # fmt: skip
+    for name, sp in ((f"num_seeds={args.seeds}", split), ("one seed", solo_split)):
+        total = sum(sp.values())
+        parts = ", ".join(f"{k[:-2]} {v / total:.0%}" for k, v in sp.items())
+        print(f"time in the loop, {name} (iterations 2+): {parts}")
+    fast, slow = collection_only(args.seeds, 2048)
+    print(f"collection only, {args.seeds} envs x 2048 steps, stacked actor: GymCollector "
+          f"{fast:.0f} frames/s, TorchRL Collector over SerialEnv {slow:.0f} frames/s "
+          f"({fast / slow:.2f}x)")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
