@@ -30,10 +30,10 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-from torchrl_trgppo.checkpoint import load_checkpoint
-from torchrl_trgppo.envs import load_normalization_state
-from torchrl_trgppo.modules import old_distribution
-from torchrl_trgppo.trainer import Trainer
+from torchrl_trgppo.bounds import old_distribution
+from torchrl_trgppo.experiments.checkpoint import load_checkpoint
+from torchrl_trgppo.experiments.envs import load_normalization_state
+from torchrl_trgppo.experiments.trainer import Trainer
 
 ROOT = Path(__file__).resolve().parents[1]
 VARIANTS = [

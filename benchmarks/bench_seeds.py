@@ -6,7 +6,7 @@ included), one thread each, interleaved over ``--repeats`` rounds:
 * ``examples/train.py num_seeds=1`` (one seed, the solo run);
 * ``examples/train.py num_seeds=N`` (``--seeds``, default 10, stacked in one process);
 * Stable-Baselines3 PPO with the same settings (``bench_throughput.py``'s script), one
-  seed, when stable-baselines3 is installed (``pip install -e ".[bench]"``).
+  seed, one torch thread, when stable-baselines3 is installed (``pip install -e ".[bench]"``).
 
 Prints the aggregate frames/s of each, the ratio batched / solo (the issue's target: at
 least 4x, bar 3x) and solo / SB3. Then, from the batched run's ``metrics.csv``, where
@@ -62,9 +62,9 @@ def collection_only(n: int, steps: int) -> tuple[float, float]:
     from torchrl.collectors import Collector
     from torchrl.envs import SerialEnv
 
-    from torchrl_trgppo.collector import GymCollector, make_torchrl_env
-    from torchrl_trgppo.envs import EnvSpec, make_gym_env
-    from torchrl_trgppo.models import build_seed_actor_critic
+    from torchrl_trgppo.experiments.collector import GymCollector, make_torchrl_env
+    from torchrl_trgppo.experiments.envs import EnvSpec, make_gym_env
+    from torchrl_trgppo.experiments.models import build_seed_actor_critic
 
     torch.set_num_threads(1)
     spec = EnvSpec(id="HalfCheetah-v5", kind="mujoco", threshold=None)
@@ -113,7 +113,8 @@ def main() -> None:
                 timed(train_cmd(args.algo, args.frames, args.seeds, batched_dir))
             )
             if sb3:
-                times["sb3"].append(timed([sys.executable, "-c", SB3_SCRIPT, str(args.frames)]))
+                sb3_cmd = [sys.executable, "-c", SB3_SCRIPT, str(args.frames), "1"]
+                times["sb3"].append(timed(sb3_cmd))
         split = time_split(batched_dir / f"seed{args.seeds - 1}")
         solo_split = time_split(Path(tmp, f"s{args.repeats - 1}"))
     fps = {

@@ -28,6 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 SB3_SCRIPT = """
 import sys, torch
+torch.set_num_threads(int(sys.argv[2]) if len(sys.argv) > 2 else torch.get_num_threads())
 import gymnasium as gym
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_util import make_vec_env

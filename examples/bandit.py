@@ -6,7 +6,7 @@ Writes ``DIR/summary.json`` (trap rates with 95% intervals, Example 1's explorat
 measure, the step-size x epochs sensitivity grid) and one PNG per bandit.
 """
 
-from torchrl_trgppo.cli import bandit_main
+from torchrl_trgppo.experiments.cli import bandit_main
 
 if __name__ == "__main__":
     bandit_main()

@@ -10,7 +10,7 @@ Each run writes to ``runs/<protocol>/<env>/<algo>/seed<k>`` (``hydra.run.dir`` t
 ``metrics.csv``, ``summary.json``, ``learning_curve.png`` and ``checkpoint.pt``.
 """
 
-from torchrl_trgppo.cli import train_main
+from torchrl_trgppo.experiments.cli import train_main
 
 if __name__ == "__main__":
     train_main()

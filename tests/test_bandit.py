@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from torchrl_trgppo import bandit
+from torchrl_trgppo.experiments import bandit
 
 
 def test_example1_exact_values():
@@ -17,6 +17,7 @@ def test_example1_exact_values():
     assert ppo[2] > ppo[1] > ppo[0]
 
 
+@pytest.mark.slow
 def test_discrete_bandit_learns_the_optimal_arm():
     for algo in bandit.ALGORITHMS:
         out = bandit.run_discrete(algo, seeds=20, iterations=300, batch=16, epochs=10, lr=0.03)

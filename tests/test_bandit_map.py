@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from torchrl_trgppo import bandit_map as M
+from torchrl_trgppo.experiments import bandit_map as M
 
 
 def small(problem, **kw):

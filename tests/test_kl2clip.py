@@ -16,6 +16,7 @@ from reference import (
     gaussian_kl,
 )
 from scipy import optimize
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from torchrl_trgppo import kl2clip
 from torchrl_trgppo.kl2clip import (
@@ -192,7 +193,7 @@ def test_gaussian_matches_brentq_family(dtype, tol):
             assert _rel(float(log_high[0]), ref_high) <= tol, (z, delta)
 
 
-@pytest.mark.parametrize("d", [1, 2, 3, 6, 17])
+@pytest.mark.parametrize("d", [1, 2, 3, 6, pytest.param(17, marks=pytest.mark.slow)])
 def test_gaussian_is_optimal_against_slsqp(d):
     """The closed-form family is not assumed: SLSQP searches all diagonal Gaussians."""
     rng = np.random.default_rng(d)
@@ -523,12 +524,30 @@ def test_bad_inputs_name_the_argument():
         gaussian_delta_from_epsilon(0.2, 2, side="both")
 
 
+class _NoHostSync(TorchDispatchMode):
+    """Raises on any read of a tensor's value by the host (``.item()``, ``bool()``,
+    ``float()``, ``.tolist()``): they all dispatch ``aten._local_scalar_dense``."""
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func in (torch.ops.aten._local_scalar_dense.default, torch.ops.aten.item.default):
+            raise AssertionError(f"host synchronisation: {func}")
+        return func(*args, **(kwargs or {}))
+
+
 def test_no_host_sync_without_validation():
-    """With validate=False the solvers are traceable end to end (no data-dependent branch)."""
+    """With validate=False the hot path never reads a tensor on the host."""
     lp = torch.rand(16).clamp_min(1e-4).log()
     z = torch.randn(16, 6)
-    torch.jit.trace(lambda x: discrete_log_bounds(x, 0.02, validate=False), (lp,))
-    torch.jit.trace(lambda x: gaussian_log_bounds(x, 0.02, validate=False), (z,))
+    delta = torch.tensor(0.02)
+    with _NoHostSync():
+        discrete_log_bounds(lp, 0.02, validate=False)
+        discrete_log_bounds(lp, delta, validate=False)
+        for method in ("exact", "isotropic", "reference"):
+            gaussian_log_bounds(z, 0.02, method, validate=False)
+        truncate_log_bounds(*gaussian_log_bounds(z, delta, validate=False), torch.tensor(0.2))
+    # and the guard does catch one: validation reads the inputs
+    with pytest.raises(AssertionError, match="host synchronisation"), _NoHostSync():
+        gaussian_log_bounds(z, 0.02, validate=True)
 
 
 def test_nan_and_out_of_range_inputs_are_never_silent():

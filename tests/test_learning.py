@@ -17,6 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 from custom_pipeline import train
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "env_name,threshold", [("CartPole-v1", 75.0), ("InvertedPendulum-v5", 40.0)]
 )

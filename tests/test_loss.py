@@ -217,7 +217,7 @@ def test_klto_clip_equals_in_loss_bounds(kind, delta):
 
 
 def trg_old(loss, td):
-    from torchrl_trgppo.modules import old_distribution
+    from torchrl_trgppo.bounds import old_distribution
 
     return old_distribution(loss.actor_network, td)
 
@@ -545,10 +545,10 @@ def test_compiles_with_fullgraph(kind):
 )
 def test_statistics_read_the_old_parameters_without_rebuilding(dist_class, kwargs, fast):
     """The fast path for the statistics' KL gives what rebuilding the distribution gives."""
-    from torchrl_trgppo.loss import policy_kl
-    from torchrl_trgppo.modules import (
-        _gaussian_parts,
+    from torchrl_trgppo.bounds import (
+        gaussian_parts,
         old_distribution,
+        policy_kl,
         stored_gaussian_params,
     )
 
@@ -556,7 +556,7 @@ def test_statistics_read_the_old_parameters_without_rebuilding(dist_class, kwarg
     td = batch(actor)
     params = stored_gaussian_params(actor, td)
     assert (params is not None) == fast
-    loc, scale, _ = _gaussian_parts(old_distribution(actor, td))
+    loc, scale, _ = gaussian_parts(old_distribution(actor, td))
     if fast:
         torch.testing.assert_close(params[0], loc)
         torch.testing.assert_close(params[1], scale)
@@ -588,3 +588,60 @@ def test_broken_batches_raise_by_name():
             KLToClip(actor, delta=delta)
         with pytest.raises(ValueError, match="delta"):
             TRGClipPPOLoss(actor, critic(), delta=delta)
+
+
+def test_policy_kl_is_kl_old_new_summed_over_action_dims():
+    """Against torch's own KL of the independent Gaussians: direction and the sum over dims."""
+    from torch import distributions as D
+
+    from torchrl_trgppo import policy_kl
+
+    torch.manual_seed(0)
+    loc0, loc1 = torch.randn(5, ACT), torch.randn(5, ACT)
+    s0, s1 = torch.rand(5, ACT) + 0.3, torch.rand(5, ACT) + 0.3
+    old, new = IndependentNormal(loc0, s0), IndependentNormal(loc1, s1)
+    want = D.kl_divergence(
+        D.Independent(D.Normal(loc0, s0), 1), D.Independent(D.Normal(loc1, s1), 1)
+    )
+    torch.testing.assert_close(policy_kl(old, new), want)
+    reverse = D.kl_divergence(
+        D.Independent(D.Normal(loc1, s1), 1), D.Independent(D.Normal(loc0, s0), 1)
+    )
+    assert not torch.allclose(want, reverse)
+
+
+def test_kl_to_clip_truncates_to_ppo_unless_told_not_to():
+    actor = gaussian_actor()
+    td = batch(actor)
+    eps = 0.2
+    cut = KLToClip(actor, delta=1e-4, clip_epsilon=eps)(td.clone())
+    raw = KLToClip(actor, delta=1e-4, clip_epsilon=eps, truncate=False)(td.clone())
+    assert (cut["clip_log_high"] >= math.log1p(eps) - 1e-7).all()
+    assert (cut["clip_log_low"] <= math.log1p(-eps) + 1e-7).all()
+    assert (raw["clip_log_high"] < math.log1p(eps)).any()  # a tiny delta: narrower than PPO
+
+
+def test_the_loss_statistics_are_the_max_and_mean_they_are_named():
+    actor, value = gaussian_actor(), critic()
+    td = KLToClip(actor, delta=0.05)(batch(actor))
+    out = TRGClipPPOLoss(actor, value, delta=0.05)(td)
+    high, low = td["clip_log_high"].exp(), td["clip_log_low"].exp()
+    torch.testing.assert_close(out["clip_upper_max"], high.max())
+    torch.testing.assert_close(out["clip_upper_mean"], high.mean())
+    torch.testing.assert_close(out["clip_lower_min"], low.min())
+    assert out["clip_upper_max"] > out["clip_upper_mean"]
+
+
+def test_the_private_torchrl_hooks_the_loss_overrides_still_exist():
+    """TRGClipPPOLoss overrides ClipPPOLoss's private _clip_bounds and _log_weight and reads
+    _cached_critic_network_params_detached; a TorchRL release that renames one would
+    silently bypass TRGPPO's bounds. pyproject pins the torchrl series this was checked on."""
+    import inspect
+
+    from torchrl.objectives import PPOLoss
+
+    assert isinstance(inspect.getattr_static(ClipPPOLoss, "_clip_bounds"), property)
+    assert "self._clip_bounds" in inspect.getsource(ClipPPOLoss.forward)
+    assert "self._log_weight(" in inspect.getsource(ClipPPOLoss.forward)
+    assert callable(PPOLoss._log_weight)
+    assert "_cached_critic_network_params_detached" in dir(PPOLoss)

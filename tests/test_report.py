@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
 
-from torchrl_trgppo import report
-from torchrl_trgppo.cli import CONFIG_DIR
-from torchrl_trgppo.trainer import Trainer
+from torchrl_trgppo.experiments import report
+from torchrl_trgppo.experiments.cli import CONFIG_DIR
+from torchrl_trgppo.experiments.trainer import Trainer
 
 
 def test_avg_return_last40_and_threshold():
@@ -27,9 +27,11 @@ def test_avg_return_last40_and_threshold():
 
 
 def test_iqm_matches_the_definition():
-    x = np.arange(8.0)
+    # skewed, unsorted: the IQM (mean of the middle half) is neither the mean nor the median
+    x = np.array([900.0, 1.0, 3.0, 2.0, 5.0, 4.0, 8.0, 13.0])
     iqm, lo, hi = report.iqm_with_ci(x)
-    assert iqm == pytest.approx(np.mean(x[2:6]))
+    assert iqm == pytest.approx(np.mean([3.0, 4.0, 5.0, 8.0]))
+    assert iqm != pytest.approx(np.mean(x)) and iqm != pytest.approx(np.median(x))
     assert lo <= iqm <= hi
 
 

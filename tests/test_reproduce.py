@@ -14,9 +14,9 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
-from torchrl_trgppo.cli import CONFIG_DIR
+from torchrl_trgppo.experiments.cli import CONFIG_DIR
+from torchrl_trgppo.experiments.trainer import Trainer
 from torchrl_trgppo.kl2clip import gaussian_delta_from_epsilon
-from torchrl_trgppo.trainer import Trainer
 
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "mujoco"
 TIMING = {"fps", "time_s", "collect_s", "prepare_s", "update_s"}

@@ -17,9 +17,9 @@ from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 
 from torchrl_trgppo import KLToClip, TRGClipPPOLoss
-from torchrl_trgppo.cli import CONFIG_DIR
-from torchrl_trgppo.models import build_actor_critic, build_seed_actor_critic
-from torchrl_trgppo.trainer import ConfigError, Trainer, clip_grad_norm_per_seed_
+from torchrl_trgppo.experiments.cli import CONFIG_DIR
+from torchrl_trgppo.experiments.models import build_actor_critic, build_seed_actor_critic
+from torchrl_trgppo.experiments.trainer import ConfigError, Trainer, clip_grad_norm_per_seed_
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["ppo.frames_per_batch=256", "ppo.minibatch_size=64", "ppo.epochs=2", "progress=false",
@@ -199,6 +199,7 @@ def test_num_seeds_settings_it_cannot_run_are_refused_by_name(tmp_path, override
         Trainer(cfg_for("env=hopper", *SMALL, *overrides), tmp_path)
 
 
+@pytest.mark.slow
 def test_a_batched_run_resumes_after_sigkill_without_duplicated_rows(tmp_path):
     overrides = ["env=hopper", "total_frames=10240", "checkpoint_every=512", "num_seeds=2",
                  "eval.every=0", *SMALL]  # fmt: skip

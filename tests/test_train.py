@@ -15,12 +15,13 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from torchrl_trgppo.cli import CONFIG_DIR
-from torchrl_trgppo.trainer import ConfigError, Trainer
+from torchrl_trgppo.experiments.cli import CONFIG_DIR
+from torchrl_trgppo.experiments.trainer import ConfigError, Trainer
 
 ROOT = Path(__file__).resolve().parents[1]
 ENVS = sorted(p.stem for p in (ROOT / "configs" / "env").glob("*.yaml"))
 ALGOS = sorted(p.stem for p in (ROOT / "configs" / "algo").glob("*.yaml"))
+TIMING = {"fps", "time_s", "collect_s", "prepare_s", "update_s"}
 SMALL = ["ppo.frames_per_batch=256", "ppo.minibatch_size=64", "ppo.epochs=2", "progress=false"]
 
 
@@ -140,11 +141,42 @@ def test_stop_at_frames_then_resume_keeps_the_schedules(tmp_path):
     assert [r["iteration"] for r in resumed] == [str(i) for i in range(1, 7)]
     # the learning-rate annealing follows total_frames across the stop
     assert [r["lr"] for r in resumed] == [r["lr"] for r in straight]
-    assert resumed[:2] == straight[:2] or [r["frames"] for r in resumed] == [
-        r["frames"] for r in straight
+    drop = lambda t: [{k: v for k, v in r.items() if k not in TIMING} for r in t]  # noqa: E731
+    # before the stop the two runs are the same run
+    assert drop(resumed[:2]) == drop(straight[:2])
+    assert [r["frames"] for r in resumed] == [r["frames"] for r in straight]
+
+
+def test_resume_restores_every_piece_of_state(tmp_path):
+    """What the checkpoint holds comes back: weights, Adam, normalisation, the generators,
+    the recent returns, the counters (each dropped piece fails here)."""
+    from torchrl_trgppo.experiments.envs import normalization_state
+
+    common = ["env=hopper", "total_frames=1536", "checkpoint_every=256", "num_seeds=2", *SMALL]
+    Trainer(cfg_for(*common, "stop_at_frames=512"), tmp_path).run(progress=False)
+    saved = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    trainer = Trainer(cfg_for(*common, "resume=true"), tmp_path)
+    for k, v in trainer.loss.state_dict().items():
+        torch.testing.assert_close(v, saved["loss"][k], rtol=0, atol=0)
+    for a, b in zip(
+        trainer.optim.state_dict()["state"].values(), saved["optimizer"]["state"].values()
+    ):
+        for k in b:
+            torch.testing.assert_close(a[k], b[k], rtol=0, atol=0)
+    for env, norm in zip(trainer.collector.envs, saved["normalization"]):
+        for k, v in normalization_state(env).items():
+            torch.testing.assert_close(v, norm[k], rtol=0, atol=0)
+    for g, rng in zip(trainer.generators, saved["rng"]):
+        assert torch.equal(g.get_state(), rng)
+    assert [list(r) for r in trainer.recent_returns] == [
+        r.tolist() for r in saved["recent_returns"]
     ]
+    assert (trainer.iteration, trainer.frames) == (2, 512)
+    assert trainer.collector.frames == 1024
+    trainer.collector.shutdown()
 
 
+@pytest.mark.slow
 def test_sigkill_and_resume_lose_at_most_one_interval(tmp_path):
     overrides = ["env=hopper", "total_frames=20480", "checkpoint_every=512", *SMALL]
     cmd = [
@@ -299,6 +331,7 @@ def test_a_checkpoint_knows_its_run(tmp_path):
         Trainer(cfg_for(*common, "algo=trgppo", "resume=true"), tmp_path)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_sigint_and_sigterm_checkpoint_and_stop_cleanly(tmp_path, signum):
     overrides = ["env=hopper", "total_frames=20480", "checkpoint_every=10240", *SMALL]

@@ -8,24 +8,24 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
-from torch import distributions as D
 from torchrl.objectives import ClipPPOLoss
 
-from torchrl_trgppo.kl2clip import truncate_log_bounds
-from torchrl_trgppo.modules import (
-    _gaussian_parts,
-    _prob_module,
+from torchrl_trgppo.bounds import (
     check_seed_dims,
     check_trgppo_settings,
     default_truncate,
+    diag_gaussian_kl,
     is_discrete,
     old_distribution,
+    policy_kl,
+    prob_module,
     reject_composite,
     stored_gaussian_params,
     trgppo_log_bounds,
 )
+from torchrl_trgppo.kl2clip import truncate_log_bounds
 
-__all__ = ["TRGClipPPOLoss", "policy_kl"]
+__all__ = ["TRGClipPPOLoss"]
 
 _STAT_KEYS = (
     "clip_upper_mean",
@@ -36,28 +36,6 @@ _STAT_KEYS = (
     "kl_mean",
     "kl_max",
 )
-
-
-def policy_kl(old: D.Distribution, new: D.Distribution) -> torch.Tensor:
-    """Per-state KL, the paper's :math:`D^s_{KL}(\\pi_{old}, \\pi)` (Section 4.1).
-
-    Exact for categorical policies and for diagonal Gaussians, tanh-squashed or not (the
-    squash is a bijection and leaves the divergence unchanged).
-
-    Returns:
-        A tensor of the policies' batch shape.
-    """
-    if is_discrete(old):
-        return D.kl_divergence(old, new)
-    loc0, scale0, _ = _gaussian_parts(old)
-    return _diag_gaussian_kl(loc0, scale0, new)
-
-
-def _diag_gaussian_kl(loc0, scale0, new: D.Distribution) -> torch.Tensor:
-    loc1, scale1, _ = _gaussian_parts(new)
-    var_ratio = (scale0 / scale1).pow(2)
-    kl = 0.5 * (var_ratio + ((loc1 - loc0) / scale1).pow(2) - 1 - var_ratio.log())
-    return kl.sum(-1)
 
 
 class TRGClipPPOLoss(ClipPPOLoss):
@@ -216,7 +194,7 @@ class TRGClipPPOLoss(ClipPPOLoss):
         # computed from; the bounds KLToClip writes are read when present but, like the
         # advantage for ClipPPOLoss, not required (see KLToClip.out_keys)
         keys = list(self._in_keys)
-        for key in _prob_module(self.actor_network).in_keys:
+        for key in prob_module(self.actor_network).in_keys:
             if key not in keys:
                 keys.append(key)
         self._in_keys = keys
@@ -331,7 +309,7 @@ class TRGClipPPOLoss(ClipPPOLoss):
         with torch.no_grad():
             eps = self.clip_epsilon
             if new_dist is not None and old_params is not None:
-                kl = _diag_gaussian_kl(*old_params, new_dist)
+                kl = diag_gaussian_kl(*old_params, new_dist)
             elif new_dist is not None and old_dist is not None:
                 kl = policy_kl(old_dist, new_dist)
             else:

@@ -12,296 +12,21 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import (
-    CompositeDistribution,
-    ProbabilisticTensorDictModule,
-    ProbabilisticTensorDictSequential,
-    TensorDictModuleBase,
-)
+from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
-from torch import distributions as D
-from torchrl.modules.distributions import IndependentNormal, TanhNormal
 
-from torchrl_trgppo.kl2clip import (
-    DELTA_SIDES,
-    GAUSSIAN_METHODS,
-    discrete_delta_from_epsilon,
-    discrete_log_bounds,
-    gaussian_delta_from_epsilon,
-    gaussian_log_bounds,
-    truncate_log_bounds,
+from torchrl_trgppo.bounds import (
+    check_seed_dims,
+    check_trgppo_settings,
+    default_truncate,
+    is_discrete,
+    old_distribution,
+    prob_module,
+    reject_composite,
+    trgppo_log_bounds,
 )
 
-__all__ = [
-    "KLToClip",
-    "anneal_log_bounds",
-    "is_discrete",
-    "old_distribution",
-    "resolve_delta",
-    "stored_gaussian_params",
-    "trgppo_log_bounds",
-    "whiten_action",
-]
-
-_DISCRETE = (D.Categorical, D.OneHotCategorical)
-
-
-def is_discrete(dist: D.Distribution) -> bool:
-    """Whether TRGPPO treats ``dist`` as a categorical policy (bounds from log-prob only)."""
-    return isinstance(dist, _DISCRETE)
-
-
-def _gaussian_parts(dist: D.Distribution):
-    """(loc, scale, squash) of a diagonal Gaussian, squash = the TanhNormal or None."""
-    squash = None
-    base = dist
-    if isinstance(dist, TanhNormal):
-        squash = dist
-        base = dist.base_dist
-    if isinstance(base, D.Independent):
-        base = base.base_dist
-    if isinstance(base, D.Normal):
-        return base.loc, base.scale, squash
-    raise NotImplementedError(
-        f"TRGPPO bounds are implemented for Normal, IndependentNormal, TanhNormal and "
-        f"categorical policies; got {type(dist).__name__}. Implement the bounds for it or "
-        f"use one of those distribution classes."
-    )
-
-
-def whiten_action(dist: D.Distribution, action: torch.Tensor) -> torch.Tensor:
-    """The whitened pre-squash action ``z = (x - loc) / scale`` of a Gaussian policy.
-
-    For TorchRL's ``TanhNormal`` the action is first mapped back from ``[low, high]`` to
-    ``(-1, 1)`` and un-squashed with ``atanh`` in float64. An action stored exactly at a
-    limit (tanh saturated in the action's dtype) is pulled in by one unit of that dtype's
-    precision, the most the stored action can tell about ``x``.
-
-    Args:
-        dist: the old policy's distribution, batch shape ``B`` and event shape ``[d]``
-            (or a ``Normal`` of shape ``B + [d]``).
-        action: the stored action, shape ``B + [d]``.
-
-    Returns:
-        ``z`` of shape ``B + [d]`` in ``action``'s dtype.
-    """
-    loc, scale, squash = _gaussian_parts(dist)
-    x = action.to(torch.float64)
-    if squash is not None:
-        low = torch.as_tensor(squash.low, device=x.device).to(torch.float64)
-        high = torch.as_tensor(squash.high, device=x.device).to(torch.float64)
-        y = (x - (high + low) / 2) / ((high - low) / 2)
-        limit = 1 - torch.finfo(action.dtype).eps
-        x = torch.atanh(y.clamp(-limit, limit))
-    z = (x - loc.to(torch.float64)) / scale.to(torch.float64)
-    return z.to(action.dtype)
-
-
-def _prob_module(actor) -> ProbabilisticTensorDictModule:
-    if isinstance(actor, ProbabilisticTensorDictModule):
-        return actor
-    if isinstance(actor, ProbabilisticTensorDictSequential):
-        for module in reversed(list(actor.modules())):
-            if isinstance(module, ProbabilisticTensorDictModule):
-                return module
-    raise TypeError(
-        f"actor_network must be a tensordict.nn ProbabilisticTensorDictModule or "
-        f"ProbabilisticTensorDictSequential (e.g. torchrl's ProbabilisticActor); got "
-        f"{type(actor).__name__}."
-    )
-
-
-_COMPOSITE_MSG = (
-    "TRGPPO clipping bounds for composite (multi-head) action distributions are not "
-    "implemented: each head would need its own trust region. Use ClipPPOLoss or a "
-    "single-head policy."
-)
-
-
-def reject_composite(actor) -> None:
-    """Raise ``NotImplementedError`` for an actor with a composite (multi-head) distribution."""
-    cls = getattr(_prob_module(actor), "distribution_class", None)
-    if isinstance(cls, type) and issubclass(cls, CompositeDistribution):
-        raise NotImplementedError(_COMPOSITE_MSG)
-
-
-def stored_gaussian_params(actor, tensordict: TensorDictBase):
-    """``(loc, scale)`` of the old diagonal Gaussian, read from ``tensordict`` without
-    building the distribution, or None where that is not the distribution's own
-    parameterisation (any class but ``Normal``/``IndependentNormal``/``TanhNormal``, or a
-    ``TanhNormal`` with ``tanh_loc=True``, which transforms ``loc``).
-
-    Building a ``TanhNormal`` costs about as much as the rest of a minibatch's statistics;
-    the loss reads its per-state KL from these instead.
-    """
-    module = _prob_module(actor)
-    cls = getattr(module, "distribution_class", None)
-    kwargs = getattr(module, "distribution_kwargs", None) or {}
-    if cls not in (D.Normal, IndependentNormal, TanhNormal) or kwargs.get("tanh_loc", False):
-        return None
-    names = list(getattr(module, "dist_keys", []))
-    if "loc" not in names or "scale" not in names:
-        return None
-    in_keys = list(module.in_keys)
-    keys = tensordict.keys(True)
-    loc_key, scale_key = in_keys[names.index("loc")], in_keys[names.index("scale")]
-    if loc_key not in keys or scale_key not in keys:
-        return None
-    return tensordict.get(loc_key), tensordict.get(scale_key)
-
-
-def old_distribution(actor, tensordict: TensorDictBase) -> D.Distribution:
-    """Rebuild the behaviour policy from the parameters stored in ``tensordict``.
-
-    Uses the actor's last probabilistic module (its distribution class and keyword
-    arguments) without running any network, so the result is the policy that collected
-    the data, not the current one.
-
-    Raises:
-        KeyError: a distribution parameter the module reads is not in ``tensordict``.
-        NotImplementedError: composite (multi-head) distributions.
-    """
-    module = _prob_module(actor)
-    missing = [key for key in module.in_keys if key not in tensordict.keys(True)]
-    if missing:
-        raise KeyError(
-            f"TRGPPO needs the old policy's distribution parameters {missing} in the "
-            f"tensordict (the in_keys of the actor's probabilistic module). Keep them in the "
-            f"collected data (the collector does by default) or run KLToClip before they "
-            f"are dropped."
-        )
-    dist = module.get_dist(tensordict)
-    if isinstance(dist, CompositeDistribution):
-        raise NotImplementedError(_COMPOSITE_MSG)
-    return dist
-
-
-def resolve_delta(
-    delta,
-    dist: D.Distribution,
-    clip_epsilon: float | torch.Tensor,
-    method: str,
-    log_prob: torch.Tensor | None = None,
-    advantage: torch.Tensor | None = None,
-    delta_side: str = "upper",
-    seed_dims: int = 0,
-):
-    """The numeric delta for ``delta="auto"`` (the paper's epsilon-matched rules) or as given.
-
-    Discrete: the per-batch rule of Section 5.2 (needs ``log_prob`` and ``advantage``).
-    Gaussian: the mode-matched rule of :func:`~torchrl_trgppo.gaussian_delta_from_epsilon`
-    on ``delta_side`` (default ``"upper"``, ``u(0) = 1 + eps``, the side the authors
-    chose), for ``KL(old || new)`` with ``method="exact"``/``"isotropic"`` and with the
-    released code's formula for its reverse divergence with ``method="reference"``.
-
-    ``seed_dims``: the number of leading batch dimensions that index independent runs
-    (seeds); the per-batch discrete rule is then applied within each run, and the delta
-    returned is shaped to broadcast against ``log_prob``.
-    """
-    if not (isinstance(delta, str) and delta == "auto"):
-        return delta
-    if is_discrete(dist):
-        if advantage is None:
-            raise KeyError(
-                "delta='auto' for a categorical policy uses the paper's per-batch rule, "
-                "which needs the advantage: run the value estimator (GAE) before "
-                "KLToClip, or set a numeric delta."
-            )
-        if not seed_dims:
-            return discrete_delta_from_epsilon(log_prob, advantage, clip_epsilon)
-        runs = log_prob.shape[:seed_dims]
-        per_run = discrete_delta_from_epsilon(
-            log_prob.reshape(*runs, -1), advantage.reshape(*runs, -1), clip_epsilon, dim=-1
-        )
-        return per_run.reshape(*runs, *([1] * (log_prob.ndim - seed_dims)))
-    action_dim = dist.event_shape[-1] if len(dist.event_shape) else dist.batch_shape[-1]
-    rule = "reference" if method == "reference" else "consistent"
-    delta = gaussian_delta_from_epsilon(clip_epsilon, int(action_dim), delta_side, rule)
-    if isinstance(delta, torch.Tensor) or delta > 0:
-        return delta
-    return torch.zeros((), dtype=torch.float64)  # eps annealed to 0: only tensors hold 0
-
-
-def anneal_log_bounds(
-    log_low: torch.Tensor, log_high: torch.Tensor, factor: float
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Shrink a clipping range towards 1 in ratio space, as the released code's Atari runs.
-
-    ``u <- 1 + (u - 1) f`` and ``l <- 1 - (1 - l) f`` with ``f`` the remaining share of
-    training (``ppo2.py:499-500`` of the authors' code), in log space.
-    """
-    if factor == 1.0:
-        return log_low, log_high
-    return torch.log1p(torch.expm1(log_low) * factor), torch.log1p(torch.expm1(log_high) * factor)
-
-
-def trgppo_log_bounds(
-    dist: D.Distribution,
-    action: torch.Tensor,
-    log_prob: torch.Tensor,
-    delta,
-    clip_epsilon: float | torch.Tensor,
-    method: str = "exact",
-    advantage: torch.Tensor | None = None,
-    validate: bool = True,
-    *,
-    delta_side: str = "upper",
-    truncate: bool = True,
-    anneal_factor: float = 1.0,
-    seed_dims: int = 0,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """TRGPPO log clipping range (Eq. 3, and its truncation) for stored samples.
-
-    Args:
-        dist: the old (behaviour) policy, see :func:`old_distribution`.
-        action: the stored action.
-        log_prob: the stored :math:`\\log\\pi_{old}(a|s)`, batch shape ``B``.
-        delta: a positive float or tensor, or ``"auto"`` (see :func:`resolve_delta`).
-        clip_epsilon: PPO's :math:`\\epsilon`, used for the truncation and ``"auto"``.
-        method: ``"exact"``, ``"isotropic"`` or ``"reference"`` (Gaussian policies only).
-        advantage: needed by ``delta="auto"`` for categorical policies.
-        validate: check inputs (one host synchronisation per call).
-        delta_side: the side ``delta="auto"`` matches to PPO's at the mode (Gaussian).
-        truncate: apply the paper's truncation to PPO's range (the released code does not).
-        anneal_factor: shrink the range towards 1 by this factor in ratio space (the
-            released code's Atari runs pass the remaining share of training).
-        seed_dims: leading dimensions of ``B`` that index independent runs (seeds): the
-            per-batch rule of ``delta="auto"`` for categorical policies is applied within
-            each run; everything else is per sample already.
-
-    Returns:
-        ``(log_low, log_high)`` of shape ``B``.
-    """
-    if (
-        isinstance(clip_epsilon, torch.Tensor)
-        and clip_epsilon.device.type == "cpu"
-        and not torch.compiler.is_compiling()
-    ):
-        # reading a CPU tensor synchronises nothing and saves a dozen tensor ops; on an
-        # accelerator, or compiled, ClipPPOLoss's scheduled buffer stays a tensor
-        clip_epsilon = float(clip_epsilon)
-    delta = resolve_delta(
-        delta, dist, clip_epsilon, method, log_prob, advantage, delta_side, seed_dims
-    )
-    if is_discrete(dist):
-        log_low, log_high = discrete_log_bounds(log_prob, delta, validate=validate)
-    else:
-        # the Gaussian bounds never read the log-prob, but a NaN there is a broken batch
-        if validate and not bool(torch.isfinite(log_prob).all()):
-            raise ValueError("log_prob (the stored sample log-probability) holds NaN or inf.")
-        z = whiten_action(dist, action)
-        log_low, log_high = gaussian_log_bounds(z, delta, method, validate=validate)
-        if log_low.shape != log_prob.shape:
-            raise ValueError(
-                f"the Gaussian bounds have shape {tuple(log_low.shape)} but the stored "
-                f"log-prob has shape {tuple(log_prob.shape)}: the policy's log-prob must sum "
-                f"over the action dimension (use IndependentNormal/TanhNormal, or Normal "
-                f"with a summed log-prob)."
-            )
-    log_low, log_high = anneal_log_bounds(log_low, log_high, anneal_factor)
-    if truncate:
-        return truncate_log_bounds(log_low, log_high, clip_epsilon)
-    return log_low, log_high
+__all__ = ["KLToClip"]
 
 
 class KLToClip(TensorDictModuleBase):
@@ -356,7 +81,7 @@ class KLToClip(TensorDictModuleBase):
         validate (bool): check the inputs for NaN/infinite values. Defaults to ``True``.
         seed_dims (int): leading batch dimensions that index independent runs, as for an
             actor with a leading seed dimension
-            (:func:`~torchrl_trgppo.models.build_seed_actor_critic`): each run's samples
+            (:func:`~torchrl_trgppo.experiments.models.build_seed_actor_critic`): each run's samples
             get the bounds they would get alone (the per-batch discrete rule of
             ``delta="auto"`` is applied per run). Defaults to 0.
 
@@ -421,7 +146,7 @@ class KLToClip(TensorDictModuleBase):
         seed_dims: int = 0,
     ):
         super().__init__()
-        self._prob_module = _prob_module(actor_network)
+        self._prob_module = prob_module(actor_network)
         reject_composite(self._prob_module)
         check_trgppo_settings(delta, clip_epsilon, method, delta_side)
         self.delta = delta
@@ -507,50 +232,3 @@ class KLToClip(TensorDictModuleBase):
         tensordict.set(self.tensor_keys.log_low, log_low)
         tensordict.set(self.tensor_keys.log_high, log_high)
         return tensordict
-
-
-def default_truncate(method: str, truncate: bool | None) -> bool:
-    """``truncate=None`` means the paper's truncation, except for the released code's bounds."""
-    if truncate is None:
-        return method != "reference"
-    if not isinstance(truncate, bool):
-        raise ValueError(f"truncate must be True, False or None, got {truncate!r}.")
-    return truncate
-
-
-def check_seed_dims(seed_dims) -> int:
-    """``seed_dims`` must be a non-negative integer."""
-    if isinstance(seed_dims, bool) or not isinstance(seed_dims, int) or seed_dims < 0:
-        raise ValueError(f"seed_dims must be a non-negative integer, got {seed_dims!r}.")
-    return seed_dims
-
-
-def check_trgppo_settings(delta, clip_epsilon, method, delta_side: str = "upper") -> None:
-    """Fail early, naming the setting, on a bad delta, clip_epsilon, method or delta_side."""
-    if isinstance(delta, str):
-        if delta != "auto":
-            raise ValueError(f"delta must be a positive number or 'auto', got {delta!r}.")
-    elif isinstance(delta, torch.Tensor):
-        # checked once here, at construction, so the forward needs no host read for it
-        if not delta.is_floating_point() or not bool((torch.isfinite(delta) & (delta > 0)).all()):
-            raise ValueError(f"delta must be positive and finite everywhere, got {delta!r}.")
-    else:
-        try:
-            ok = not isinstance(delta, bool) and 0 < float(delta) < float("inf")
-        except (TypeError, ValueError):
-            ok = False
-        if not ok:
-            raise ValueError(f"delta must be a positive number or 'auto', got {delta!r}.")
-    if isinstance(clip_epsilon, (tuple, list)):
-        raise ValueError("clip_epsilon must be a single float for TRGPPO, not a tuple.")
-    if isinstance(clip_epsilon, torch.Tensor) and clip_epsilon.numel() != 1:
-        raise ValueError(
-            f"clip_epsilon must be a float or a one-element tensor, got shape "
-            f"{tuple(clip_epsilon.shape)}."
-        )
-    if not 0 < float(clip_epsilon) < 1:  # at construction: its schedule may reach 0 later
-        raise ValueError(f"clip_epsilon must lie in (0, 1), got {clip_epsilon!r}.")
-    if method not in GAUSSIAN_METHODS:
-        raise ValueError(f"method must be one of {GAUSSIAN_METHODS}, got {method!r}.")
-    if delta_side not in DELTA_SIDES:
-        raise ValueError(f"delta_side must be one of {DELTA_SIDES}, got {delta_side!r}.")

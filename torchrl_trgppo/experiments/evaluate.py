@@ -14,8 +14,8 @@ import math
 import numpy as np
 import torch
 
-from torchrl_trgppo.collector import _split_actor
-from torchrl_trgppo.envs import EnvSpec, frozen_normalization_view, make_gym_env
+from torchrl_trgppo.experiments.collector import _split_actor
+from torchrl_trgppo.experiments.envs import EnvSpec, frozen_normalization_view, make_gym_env
 
 __all__ = ["Evaluator"]
 

@@ -14,6 +14,7 @@ do (``observation``, the distribution parameters, ``action``, ``action_log_prob`
 from __future__ import annotations
 
 import functools
+import warnings
 from collections.abc import Callable, Iterator
 
 import gymnasium as gym
@@ -61,7 +62,7 @@ class GymCollector(BaseCollector):
             ``num_seeds``: ``seeds[k] + i`` for the ``i``-th environment of seed ``k``).
         num_seeds: ``None`` (one run) or the number of independent runs whose
             environments these are, for an actor with a leading seed dimension
-            (:func:`~torchrl_trgppo.models.build_seed_actor_critic`).
+            (:func:`~torchrl_trgppo.experiments.models.build_seed_actor_critic`).
         generators: with ``num_seeds``, one ``torch.Generator`` per seed for its action
             noise (without: the global generator).
         seeds: with ``num_seeds``, the seeds' first reset seeds (default ``seed + k``).
@@ -159,7 +160,9 @@ class GymCollector(BaseCollector):
             obs = obs.float() if obs.is_floating_point() else obs
             obs = obs.reshape(*self._lead, *obs.shape[1:])
             try:
-                with torch.no_grad():
+                # the trace is of one fixed layout; tensordict's shape check warns about it
+                with torch.no_grad(), warnings.catch_warnings():
+                    warnings.simplefilter("ignore", torch.jit.TracerWarning)
                     self._traced = torch.jit.trace(module, obs, check_trace=False)
             except Exception:  # a network jit cannot trace still runs, just slower
                 self._traced = module
@@ -265,14 +268,14 @@ class GymCollector(BaseCollector):
 
 
 def make_torchrl_env(spec, seed: int):
-    """A TorchRL env over :func:`~torchrl_trgppo.envs.make_gym_env`'s gymnasium env.
+    """A TorchRL env over :func:`~torchrl_trgppo.experiments.envs.make_gym_env`'s gymnasium env.
 
     The raw running return travels from ``info`` into ``("next", "raw_return")``.
     """
     from torchrl.envs import DoubleToFloat, GymWrapper, TransformedEnv
     from torchrl.envs.gym_like import default_info_dict_reader
 
-    from torchrl_trgppo.envs import make_gym_env
+    from torchrl_trgppo.experiments.envs import make_gym_env
 
     gym_env = make_gym_env(spec, seed)
     env = GymWrapper(gym_env, categorical_action_encoding=True)

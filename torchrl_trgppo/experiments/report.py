@@ -1,6 +1,6 @@
 """Summaries, tables and figures from training runs' ``metrics.csv`` files.
 
-``python -m torchrl_trgppo.report RUNS_DIR OUT_DIR`` finds every run below ``RUNS_DIR``
+``python -m torchrl_trgppo.experiments.report RUNS_DIR OUT_DIR`` finds every run below ``RUNS_DIR``
 (a folder holding ``metrics.csv`` and ``.hydra/config.yaml`` or ``summary.json``) and
 writes to ``OUT_DIR``: ``summary.csv`` (one row per run), ``table.md`` (the paper's
 Table 1 in its own format, plus interquartile means with 95% bootstrap confidence
@@ -401,7 +401,7 @@ def plot_figures(runs: list[dict], out: Path) -> list[Path]:
 DEFAULT_COMMAND = """python examples/train.py -m hydra/launcher=cores seed=0,1,2 \\
     env=hopper,walker2d,halfcheetah algo=ppo,trgppo progress=false logger=none \\
     hydra.sweep.dir=runs/mujoco
-python -m torchrl_trgppo.report runs/mujoco results/mujoco --copy-metrics"""
+python -m torchrl_trgppo.experiments.report runs/mujoco results/mujoco --copy-metrics"""
 
 
 def write_readme(runs: list[dict], out: Path, table: str, command: str | None = None) -> None:
@@ -494,7 +494,7 @@ def report(runs_dir, out_dir, copy_metrics: bool = False, command: str | None = 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(
-        prog="python -m torchrl_trgppo.report",
+        prog="python -m torchrl_trgppo.experiments.report",
         description="Table 1, summary.csv and the paper's figures from training runs.",
     )
     parser.add_argument("runs_dir", help="folder searched for metrics.csv files")

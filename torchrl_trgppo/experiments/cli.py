@@ -2,7 +2,7 @@
 
 This is the only layer that knows Hydra: it composes ``configs/`` (at the repository
 root; install with ``pip install -e .``), builds the TorchRL logger, and hands the
-configuration to :class:`~torchrl_trgppo.trainer.Trainer` or the bandit experiments.
+configuration to :class:`~torchrl_trgppo.experiments.trainer.Trainer` or the bandit experiments.
 """
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-CONFIG_DIR = str(Path(__file__).resolve().parents[1] / "configs")
+CONFIG_DIR = str(Path(__file__).resolve().parents[2] / "configs")
 
 
 def seed_dir(seed, num_seeds) -> str:
@@ -50,7 +50,7 @@ def train(cfg) -> dict:
     """Run one training job in Hydra's output directory; print and return its summary."""
     from hydra.core.hydra_config import HydraConfig
 
-    from torchrl_trgppo.trainer import ConfigError, Trainer
+    from torchrl_trgppo.experiments.trainer import ConfigError, Trainer
 
     run_dir = HydraConfig.get().runtime.output_dir
     try:
@@ -79,7 +79,7 @@ def run_bandits(cfg) -> dict:
     sensitivity.csv, the figures and README.md."""
     from hydra.core.hydra_config import HydraConfig
 
-    from torchrl_trgppo import bandit, bandit_map
+    from torchrl_trgppo.experiments import bandit, bandit_map
 
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

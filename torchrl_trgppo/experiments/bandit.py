@@ -18,8 +18,9 @@ of ``lr`` on the surrogate
   truncated with eps.
 
 The paper does not say how each iteration optimises the surrogate, and the outcome
-depends on it; :mod:`torchrl_trgppo.bandit_map` maps that dependence. :func:`example1_delta`
-computes the exploration measure of the paper's Algorithm 1 / Example 1 exactly.
+depends on it; :mod:`torchrl_trgppo.experiments.bandit_map` maps that dependence.
+:func:`example1_delta` computes the exploration measure of the paper's Algorithm 1 /
+Example 1 exactly.
 """
 
 from __future__ import annotations

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_trgppo.bandit import (
+from torchrl_trgppo.experiments.bandit import (
     DISCRETE_REWARDS,
     continuous_reward,
     wilson_interval,

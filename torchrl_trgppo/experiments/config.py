@@ -1,0 +1,346 @@
+"""The training app's settings: every one checked, by name, before anything starts.
+
+:func:`validate_config` is what the Hydra app runs first; :func:`run_configuration` is the
+part of a configuration that changes a run's result, which a checkpoint records and a
+resume must match. The configuration is any attribute-style mapping (the app passes its
+DictConfig; ``configs/config.yaml`` documents every field); nothing here imports Hydra.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from torchrl_trgppo.experiments.checkpoint import load_checkpoint
+from torchrl_trgppo.kl2clip import DELTA_SIDES, GAUSSIAN_METHODS
+
+__all__ = [
+    "CHECKPOINT",
+    "CHECKPOINT_VERSION",
+    "ConfigError",
+    "bounds_settings",
+    "num_seeds",
+    "protocol_settings",
+    "read_checkpoint",
+    "run_configuration",
+    "validate_config",
+]
+
+CHECKPOINT = "checkpoint.pt"
+CHECKPOINT_VERSION = 3  # 2: records the run's configuration; 3: seed-stacked networks
+ALGO_LOSSES = ("trgppo", "ppo", "kl_penalty")
+COLLECTORS = ("fast", "torchrl", "multisync")
+ADVANTAGE_NORMALIZATIONS = ("minibatch", "batch")
+DISCRETE_VARIANTS = ("text", "released_atari")
+# the released code's Atari runs (run.py:158-160)
+RELEASED_ATARI_DELTA = 0.001
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot run; the message names the setting."""
+
+
+def _check_types(cfg) -> None:
+    """Types and ranges of the numeric and boolean settings, each named when wrong."""
+
+    def get(path):
+        node = cfg
+        for part in path.split("."):
+            node = node.get(part, None) if node is not None else None
+        return node
+
+    def integer(path, minimum):
+        v = get(path)
+        if v is None:
+            return
+        if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+            raise ConfigError(f"{path} must be an integer >= {minimum}, got {v!r}.")
+
+    def number(path, low, high, low_open=True):
+        v = get(path)
+        if v is None:
+            return
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        ok = ok and (low < v if low_open else low <= v) and v <= high
+        if not ok:
+            side = "(" if low_open else "["
+            raise ConfigError(f"{path} must lie in {side}{low}, {high}], got {v!r}.")
+
+    for path in ("seed",):
+        integer(path, 0)
+    for path in ("total_frames", "threads", "checkpoint_every", "ppo.frames_per_batch",
+                 "ppo.epochs", "ppo.minibatch_size", "collector.num_envs"):  # fmt: skip
+        integer(path, 1)
+    number("ppo.gamma", 0.0, 1.0)
+    number("ppo.gae_lambda", 0.0, 1.0)
+    number("ppo.max_grad_norm", 0.0, math.inf)
+    number("ppo.critic_coeff", 0.0, math.inf, low_open=False)
+    number("algo.entropy_coeff", 0.0, math.inf, low_open=False)
+    for path in ("resume", "progress", "compile", "ppo.anneal_lr", "ppo.clip_value",
+                 "ppo.normalize_advantage", "env.obs_norm", "env.reward_norm"):  # fmt: skip
+        v = get(path)
+        if v is not None and not isinstance(v, bool):
+            raise ConfigError(f"{path} must be true or false, got {v!r}.")
+    if isinstance(get("algo.delta"), bool):
+        raise ConfigError(f"algo.delta must be a positive number or 'auto', got {cfg.algo.delta}.")
+
+
+def _check_env_id(env_id: str) -> None:
+    """The gymnasium id must be registered; name the close matches when it is not."""
+    import difflib
+
+    import gymnasium as gym
+
+    if env_id.startswith("ALE/"):
+        try:
+            import ale_py
+
+            gym.register_envs(ale_py)
+        except ImportError:
+            raise ConfigError(
+                f"env.id={env_id} is an Atari task: install the atari extra "
+                f"(pip install -e '.[atari]')."
+            ) from None
+    if env_id not in gym.envs.registry:
+        close = difflib.get_close_matches(env_id, list(gym.envs.registry), n=3, cutoff=0.6)
+        hint = f" Did you mean {', '.join(close)}?" if close else ""
+        raise ConfigError(f"env.id={env_id} is not a registered gymnasium environment.{hint}")
+
+
+def num_seeds(cfg) -> int:
+    """``cfg.num_seeds`` (1 where the configuration has none)."""
+    return int(cfg.get("num_seeds", 1) or 1)
+
+
+def _check_num_seeds(cfg) -> None:
+    n = cfg.get("num_seeds", 1)
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ConfigError(f"num_seeds must be an integer >= 1, got {n!r}.")
+    if n == 1:
+        return
+    if cfg.env.kind == "atari":
+        raise ConfigError(
+            "num_seeds > 1 stacks MLP policies; the Atari CNN trains one seed per process "
+            "(num_seeds=1, and hydra/launcher=cores for several)."
+        )
+    if cfg.algo.loss == "kl_penalty":
+        raise ConfigError(
+            "num_seeds > 1 is not available for algo.loss=kl_penalty: TorchRL's KLPENPPOLoss "
+            "adapts one beta from the whole batch, which would mix the seeds; run its seeds "
+            "with num_seeds=1 (hydra/launcher=cores for several)."
+        )
+    if cfg.collector.kind != "fast":
+        raise ConfigError(
+            f"num_seeds > 1 needs collector.kind=fast, got {cfg.collector.kind!r}: TorchRL's "
+            f"collectors draw every seed's action noise from one generator, so a seed would "
+            f"not reproduce its solo run (benchmarks/bench_seeds.py measures both collectors)."
+        )
+
+
+def validate_config(cfg, run_dir: Path) -> None:
+    """Check everything that can be checked before an environment starts."""
+    _check_types(cfg)
+    _check_num_seeds(cfg)
+    _check_env_id(str(cfg.env.id))
+    ppo, algo = cfg.ppo, cfg.algo
+    if int(cfg.total_frames) <= 0:
+        raise ConfigError(f"total_frames must be positive, got {cfg.total_frames}.")
+    if cfg.stop_at_frames is not None and int(cfg.stop_at_frames) <= 0:
+        raise ConfigError(f"stop_at_frames must be positive, got {cfg.stop_at_frames}.")
+    for name in ("frames_per_batch", "epochs", "minibatch_size"):
+        if int(ppo[name]) <= 0:
+            raise ConfigError(f"ppo.{name} must be positive, got {ppo[name]}.")
+    if int(ppo.minibatch_size) > int(ppo.frames_per_batch):
+        raise ConfigError(
+            f"ppo.minibatch_size ({ppo.minibatch_size}) is larger than the batch "
+            f"(ppo.frames_per_batch = {ppo.frames_per_batch})."
+        )
+    if int(ppo.frames_per_batch) % int(ppo.minibatch_size):
+        raise ConfigError(
+            f"ppo.frames_per_batch ({ppo.frames_per_batch}) must be a multiple of "
+            f"ppo.minibatch_size ({ppo.minibatch_size})."
+        )
+    if int(ppo.frames_per_batch) % int(cfg.collector.num_envs):
+        raise ConfigError(
+            f"ppo.frames_per_batch ({ppo.frames_per_batch}) must be a multiple of "
+            f"collector.num_envs ({cfg.collector.num_envs})."
+        )
+    if int(cfg.total_frames) < int(ppo.frames_per_batch):
+        raise ConfigError(
+            f"total_frames ({cfg.total_frames}) is smaller than one batch "
+            f"(ppo.frames_per_batch = {ppo.frames_per_batch})."
+        )
+    if float(ppo.lr) <= 0:
+        raise ConfigError(f"ppo.lr must be positive, got {ppo.lr}.")
+    if algo.loss not in ALGO_LOSSES:
+        raise ConfigError(f"algo.loss must be one of {ALGO_LOSSES}, got {algo.loss!r}.")
+    if not 0 < float(algo.clip_epsilon) < 1:
+        raise ConfigError(f"algo.clip_epsilon must lie in (0, 1), got {algo.clip_epsilon}.")
+    if algo.loss == "trgppo":
+        delta = algo.delta
+        if not (delta == "auto" or (isinstance(delta, (int, float)) and 0 < delta < math.inf)):
+            raise ConfigError(f"algo.delta must be a positive number or 'auto', got {delta!r}.")
+        if algo.method not in GAUSSIAN_METHODS:
+            raise ConfigError(
+                f"algo.method must be one of {GAUSSIAN_METHODS}, got {algo.method!r}."
+            )
+        side = algo.get("delta_side", "upper")
+        if side not in DELTA_SIDES:
+            raise ConfigError(f"algo.delta_side must be one of {DELTA_SIDES}, got {side!r}.")
+        variant = algo.get("discrete_variant", "text")
+        if variant not in DISCRETE_VARIANTS:
+            raise ConfigError(
+                f"algo.discrete_variant must be one of {DISCRETE_VARIANTS}, got {variant!r}."
+            )
+        truncate = algo.get("truncate", None)
+        if truncate is not None and not isinstance(truncate, bool):
+            raise ConfigError(f"algo.truncate must be true, false or null, got {truncate!r}.")
+    norm = ppo.get("advantage_normalization", "minibatch")
+    if norm not in ADVANTAGE_NORMALIZATIONS:
+        raise ConfigError(
+            f"ppo.advantage_normalization must be one of {ADVANTAGE_NORMALIZATIONS}, got {norm!r}."
+        )
+    ev = cfg.get("eval", None)
+    if ev is not None and (int(ev.every) < 0 or int(ev.episodes) <= 0):
+        raise ConfigError(
+            f"eval.every must be >= 0 and eval.episodes positive, got {ev.every} and {ev.episodes}."
+        )
+    if cfg.collector.kind not in COLLECTORS:
+        raise ConfigError(
+            f"collector.kind must be one of {COLLECTORS}, got {cfg.collector.kind!r}."
+        )
+    if cfg.collector.kind == "multisync" and cfg.resume:
+        raise ConfigError(
+            "resume=true is not supported with collector.kind=multisync: the observation "
+            "normalisation statistics live in the worker processes and are not checkpointed; "
+            "use collector.kind=fast or torchrl for resumable runs."
+        )
+    if ev is not None and int(ev.every) > 0 and cfg.collector.kind == "multisync":
+        raise ConfigError(
+            "eval.every > 0 reads the training environments' observation statistics, which "
+            "collector.kind=multisync keeps in its worker processes: set eval.every=0."
+        )
+    if int(cfg.checkpoint_every) <= 0:
+        raise ConfigError(f"checkpoint_every must be positive, got {cfg.checkpoint_every}.")
+    if cfg.env.kind not in ("mujoco", "classic", "atari"):
+        raise ConfigError(f"env.kind must be mujoco, classic or atari, got {cfg.env.kind!r}.")
+    if cfg.resume and not (run_dir / CHECKPOINT).is_file():
+        raise ConfigError(
+            f"resume=true but the run directory {run_dir} holds no {CHECKPOINT}; start a new "
+            f"run without resume, or point hydra.run.dir at the run to continue."
+        )
+    if not cfg.resume and (run_dir / CHECKPOINT).is_file():
+        # a new run here would later resume from (or overwrite) the earlier run's state
+        raise ConfigError(
+            f"the run directory {run_dir} holds an earlier run's {CHECKPOINT}: continue it "
+            f"with resume=true, or start the new run in another hydra.run.dir (or delete "
+            f"that directory)."
+        )
+    if cfg.resume:
+        _check_checkpoint_matches(cfg, run_dir / CHECKPOINT)
+
+
+def run_configuration(cfg) -> dict:
+    """Every setting that changes a run's result, as plain data: what a checkpoint records.
+
+    Left out: where and how the run is watched or stopped (``stop_at_frames``, ``resume``,
+    ``progress``, ``checkpoint_every``, ``threads``, ``compile``, ``logger``).
+    """
+
+    def plain(node):
+        if hasattr(node, "items"):
+            return {str(k): plain(v) for k, v in node.items()}
+        if isinstance(node, (list, tuple)) or type(node).__name__ == "ListConfig":
+            return [plain(v) for v in node]
+        return node
+
+    out = {"seed": int(cfg.seed), "num_seeds": num_seeds(cfg),
+           "total_frames": int(cfg.total_frames)}  # fmt: skip
+    for group in ("env", "algo", "ppo", "protocol", "eval"):
+        if cfg.get(group, None) is not None:
+            out[group] = plain(cfg[group])
+    out["collector"] = {"kind": cfg.collector.kind, "num_envs": int(cfg.collector.num_envs)}
+    return out
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def read_checkpoint(path: Path) -> dict:
+    """The checkpoint at ``path``, or a ConfigError that says in one line what is wrong."""
+    try:
+        state = load_checkpoint(path)
+    except Exception as err:  # truncated, empty, not a torch file, unsafe content...
+        raise ConfigError(
+            f"{path} is not a readable checkpoint ({type(err).__name__}: "
+            f"{str(err).splitlines()[0] if str(err) else 'no detail'}); delete it to start "
+            f"over."
+        ) from None
+    if not isinstance(state, dict) or "version" not in state:
+        raise ConfigError(f"{path} is not a checkpoint of this training app.")
+    if state["version"] < CHECKPOINT_VERSION or "config" not in state:
+        raise ConfigError(
+            f"{path} was written by an older version of this app (checkpoint version "
+            f"{state['version']}, this app writes {CHECKPOINT_VERSION}); it cannot be resumed "
+            f"safely: delete it to start over."
+        )
+    return state
+
+
+def _check_checkpoint_matches(cfg, path: Path) -> None:
+    saved = _flatten(json.loads(read_checkpoint(path)["config"]))
+    now = _flatten(json.loads(json.dumps(run_configuration(cfg))))
+    diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+    if diff:
+        shown = ", ".join(
+            f"{k} (checkpoint {saved.get(k)!r}, now {now.get(k)!r})" for k in diff[:6]
+        )
+        more = f" and {len(diff) - 6} more" if len(diff) > 6 else ""
+        raise ConfigError(
+            f"resume=true under another configuration than the checkpoint in {path.parent} "
+            f"was written with: {shown}{more}. Resume with the run's own settings, or start "
+            f"a new run in another directory."
+        )
+
+
+_MODERN = {
+    "name": "modern",
+    "clip_action": True,
+    "reset_return_at_done": True,
+    "time_limit_terminal": False,
+    "log_std_init": 0.0,
+}
+
+
+def protocol_settings(cfg) -> dict:
+    """The protocol settings (``configs/protocol``); a config without them is modern."""
+    out = dict(_MODERN)
+    if cfg.get("protocol", None) is not None:
+        out.update({k: cfg.protocol[k] for k in cfg.protocol})
+    return out
+
+
+def bounds_settings(algo, discrete: bool) -> dict:
+    """KLToClip's and TRGClipPPOLoss's bound settings from ``algo`` for this policy."""
+    out = {
+        "delta": algo.delta,
+        "method": algo.method,
+        "delta_side": algo.get("delta_side", "upper"),
+        "truncate": algo.get("truncate", None),
+        "anneal": False,
+    }
+    if discrete:
+        if algo.get("discrete_variant", "text") == "released_atari":
+            delta = RELEASED_ATARI_DELTA if out["delta"] == "auto" else out["delta"]
+            out.update(delta=delta, truncate=False, anneal=True)
+        elif out["truncate"] is None:
+            out["truncate"] = True  # the paper's text; `method` is for Gaussians only
+    return out
