@@ -20,7 +20,9 @@ comparison of this project's ``GymCollector`` against TorchRL's ``Collector`` ov
 from __future__ import annotations
 
 import argparse
+import cProfile
 import csv
+import pstats
 import statistics
 import subprocess
 import sys
@@ -52,8 +54,12 @@ def train_cmd(algo: str, frames: int, seeds: int, run_dir: Path) -> list[str]:
 
 def time_split(run_dir: Path) -> dict[str, float]:
     with open(run_dir / "metrics.csv") as f:
-        rows = list(csv.DictReader(f))[1:]  # the first iteration carries the tracing
-    return {k: sum(float(r[k]) for r in rows) for k in ("collect_s", "prepare_s", "update_s")}
+        rows = list(csv.DictReader(f))
+    # from iteration 2 on (the first carries the tracing); the rest of each iteration is
+    # the policy statistics, evaluation, logging and checkpoints
+    split = {k: sum(float(r[k]) for r in rows[1:]) for k in ("collect_s", "prepare_s", "update_s")}
+    split["other_s"] = float(rows[-1]["time_s"]) - float(rows[0]["time_s"]) - sum(split.values())
+    return split
 
 
 def collection_only(n: int, steps: int) -> tuple[float, float]:
@@ -78,6 +84,25 @@ def collection_only(n: int, steps: int) -> tuple[float, float]:
     t = time.perf_counter()
     fast.rollout()
     fast_fps = steps * n / (time.perf_counter() - t)
+    profile = cProfile.Profile()
+    profile.runcall(fast.rollout)
+    stats = pstats.Stats(profile).stats
+    total = sum(v[2] for v in stats.values())  # own times
+
+    def cum(name, file=""):
+        return sum(v[3] for k, v in stats.items() if k[2] == name and file in k[0])
+
+    # the outermost wrapper's step holds every layer below it
+    env_steps = [v[3] for k, v in stats.items() if k[2] == "step" and "experiments/envs.py" in k[0]]
+    parts = {
+        "environments (wrappers and normalisation included)": max(env_steps),
+        "of which the MuJoCo simulator": cum("<built-in method mujoco._functions.mj_step>"),
+        "of which the normalisation statistics": cum("update", "experiments/envs.py"),
+        "action noise": cum("<built-in method torch.randn>"),
+    }
+    print(f"GymCollector profile ({n} envs x {steps} steps, cProfile, {total:.2f} s): "
+          + ", ".join(f"{k} {v / total:.0%}" for k, v in parts.items())
+          + "; the rest is the policy network and the buffers")  # fmt: skip
     envs = [make_torchrl_env(spec, s) for s in range(n)]
     env = SerialEnv(n, [lambda e=e: e for e in envs])
     coll = Collector(env, actor, frames_per_batch=steps * n, total_frames=-1)
