@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import csv
+import json
+import math
 
 import numpy as np
 import pytest
@@ -59,6 +61,18 @@ def test_report_on_real_runs(tmp_path):
     assert "| hopper | trgppo | 2 |" in table and "3200.5" in table
     for png in ("returns.png", "entropy.png", "clip_upper_mean.png", "kl_max.png"):
         assert (out / png).stat().st_size > 1000
+    # rliable's statistics: per task and algorithm, P(improvement) per task, over tasks
+    stats = json.loads((out / "statistics.json").read_text())["modern"]
+    for algo in ("ppo", "trgppo"):
+        point, low, high = stats["tasks"]["hopper"][algo]["iqm"]
+        assert low <= point <= high and stats["tasks"]["hopper"][algo]["runs"] == 2
+    p, low, high = stats["probability_of_improvement"]["hopper"]["trgppo > ppo"]
+    assert 0 <= low <= p <= high <= 1
+    assert stats["aggregate"]["ppo"]["normalised_mean"][0] == pytest.approx(1.0)
+    assert math.isfinite(stats["normalisation"]["hopper"]["random"])
+    assert (out / "performance_profile_modern.png").stat().st_size > 1000
+    assert (out / "probability_of_improvement_modern.png").stat().st_size > 1000
+    assert "P(run > a PPO run)" in (out / "README.md").read_text()
     # the copied tree reports the same numbers without the run directories
     again = report.find_runs(out)
     assert sorted(r["avg_return_last40"] for r in again) == sorted(

@@ -34,6 +34,12 @@ from pathlib import Path
 
 import numpy as np
 
+from torchrl_trgppo.experiments.statistics import (
+    plot_statistics,
+    rliable_statistics,
+    write_statistics,
+)
+
 __all__ = [
     "THRESHOLDS",
     "avg_return_last",
@@ -173,16 +179,19 @@ def summarize_metrics(path: str | Path, total_frames: int | None = None, thresho
 
 
 def iqm_with_ci(values, reps: int = 2000, seed: int = 0) -> tuple[float, float, float]:
-    """Interquartile mean and its 95% percentile-bootstrap interval (rliable's statistic)."""
-    from scipy import stats
+    """Interquartile mean over runs and its 95% stratified-bootstrap interval (``rliable``)."""
+    from rliable import library as rly
+    from rliable import metrics
 
     x = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=float)
-    if len(x) == 0:
-        return math.nan, math.nan, math.nan
-    iqm = float(stats.trim_mean(x, 0.25))
-    rng = np.random.default_rng(seed)
-    boot = stats.trim_mean(rng.choice(x, size=(reps, len(x)), replace=True), 0.25, axis=1)
-    return iqm, float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))
+    if len(x) < 2:
+        return (float(x[0]) if len(x) else math.nan), math.nan, math.nan
+    point, ci = rly.get_interval_estimates(
+        {"x": x[:, None]}, metrics.aggregate_iqm, reps=reps,
+        random_state=np.random.RandomState(seed),
+    )  # fmt: skip
+    lo, hi = np.asarray(ci["x"]).reshape(-1)[:2]
+    return float(point["x"]), float(lo), float(hi)
 
 
 def plot_learning_curve(metrics_csv, out_png, title: str = "", threshold=None) -> None:
@@ -463,11 +472,18 @@ so the numbers need not agree.
 ![max KL](kl_max.png)
 ![upper clipping range](clip_upper_mean.png)
 ![entropy](entropy.png)
+{chr(10).join(f"![{q.stem}]({q.name})" for q in _stat_figures(out))}
 """
     notes = out / "NOTES.md"  # hand-written observations survive regeneration
     if notes.is_file():
         text += "\n" + notes.read_text()
     (out / "README.md").write_text(text)
+
+
+def _stat_figures(out: Path) -> list[Path]:
+    return sorted(out.glob("performance_profile_*.png")) + sorted(
+        out.glob("probability_of_improvement_*.png")
+    )
 
 
 def report(runs_dir, out_dir, copy_metrics: bool = False, command: str | None = None) -> list[dict]:
@@ -488,8 +504,59 @@ def report(runs_dir, out_dir, copy_metrics: bool = False, command: str | None = 
     write_summary_csv(runs, out)
     table = write_table(runs, out)
     plot_figures(runs, out)
-    write_readme(runs, out, table, command)
+    stats = rliable_statistics(runs, _env_ids())
+    write_statistics(stats, out / "statistics.json")
+    plot_statistics(stats, out)
+    write_readme(runs, out, table + "\n" + statistics_table(stats), command)
     return runs
+
+
+def _env_ids() -> dict[str, str]:
+    """Task name -> gymnasium id, from ``configs/env``."""
+    from omegaconf import OmegaConf
+
+    from torchrl_trgppo.experiments.cli import CONFIG_DIR
+
+    return {
+        path.stem: str(OmegaConf.load(path).env.id)
+        for path in sorted((Path(CONFIG_DIR) / "env").glob("*.yaml"))
+    }
+
+
+def statistics_table(stats: dict) -> str:
+    """``statistics.json`` as markdown: IQM and mean with 95% CIs, P(improvement over PPO)."""
+
+    def iv(v, digits=0):
+        p, lo, hi = v
+        if not np.isfinite(lo):
+            return f"{p:.{digits}f}"
+        return f"{p:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+    lines = ["With `rliable` (stratified bootstrap, 95% CIs; score: average return over the "
+             "last 40% of a run's training episodes; `statistics.json`):", "",
+             "| protocol | task | algo | runs | IQM | mean | P(run > a PPO run) |",
+             "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for protocol, s in stats.items():
+        for env, algos in s["tasks"].items():
+            for algo, e in algos.items():
+                poi = s["probability_of_improvement"].get(env, {}).get(f"{algo} > ppo")
+                lines.append(
+                    f"| {protocol} | {env} | {algo} | {e['runs']} | {iv(e['iqm'])} | "
+                    f"{iv(e['mean'])} | {iv(poi, 2) if poi else ''} |"
+                )
+        agg = s["aggregate"]
+        for algo, e in agg.items():
+            if algo == "probability_of_improvement":
+                continue
+            poi = agg.get("probability_of_improvement", {}).get(f"{algo} > ppo")
+            lines.append(
+                f"| {protocol} | all ({len(e['tasks'])}), PPO-normalised | {algo} | "
+                f"{e['runs_per_task']}/task | {iv(e['normalised_iqm'], 2)} | "
+                f"{iv(e['normalised_mean'], 2)} | {iv(poi, 2) if poi else ''} |"
+            )
+    lines.append("")
+    lines.append("PPO-normalised: (score - random policy) / (PPO's mean - random policy) per task.")
+    return "\n".join(lines) + "\n"
 
 
 def main(argv=None):

@@ -1,0 +1,239 @@
+"""Statistics over seeds and tasks with ``rliable`` (Agarwal et al., NeurIPS 2021).
+
+Per task and algorithm: the IQM and the mean of the runs' scores with stratified-bootstrap
+95% intervals; per task and over tasks: the probability that an algorithm's run beats a
+PPO run; performance profiles. A run's score is its average return over the last 40% of
+its training episodes (the per-seed metric of the report). Over tasks, scores are
+normalised per task as ``(score - random) / (ppo - random)``: 0 is a uniform random
+policy's return, 1 the mean of PPO's runs on that task, so "1" means "as good as PPO".
+
+Everything here is ``rliable``'s own code (``library.get_interval_estimates``,
+``metrics.aggregate_iqm``, ``metrics.probability_of_improvement``,
+``library.create_performance_profile``, ``plot_utils``); this module only arranges the
+runs into its score matrices (runs x tasks).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["plot_statistics", "random_policy_return", "rliable_statistics"]
+
+BASELINE = "ppo"
+# the algorithms compared with PPO, where the runs have them
+CHALLENGERS = ("trgppo_paper", "trgppo", "trgppo_isotropic", "ppo_penalty")
+
+
+def random_policy_return(env_id: str, episodes: int = 20, seed: int = 0) -> float:
+    """Mean raw return of a uniform random policy on ``env_id`` (the normalisation's 0)."""
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    env.action_space.seed(seed)
+    total = []
+    for k in range(episodes):
+        env.reset(seed=seed + k)
+        ret, done = 0.0, False
+        while not done:
+            _, r, terminated, truncated, _ = env.step(env.action_space.sample())
+            ret += float(r)
+            done = terminated or truncated
+        total.append(ret)
+    env.close()
+    return float(np.mean(total))
+
+
+def _interval(point, ci, reps_note=None) -> list[float]:
+    return [float(point), float(ci[0]), float(ci[1])]
+
+
+def _scores(runs, protocol, env, algo) -> np.ndarray:
+    vals = [
+        r["avg_return_last40"]
+        for r in runs
+        if r.get("protocol", "modern") == protocol and r["env"] == env and r["algo"] == algo
+    ]
+    return np.asarray([v for v in vals if v is not None and np.isfinite(v)], dtype=float)
+
+
+def rliable_statistics(runs: list[dict], env_ids: dict[str, str], reps: int = 2000,
+                       seed: int = 0) -> dict:  # fmt: skip
+    """The statistics of ``runs`` (as :func:`~torchrl_trgppo.experiments.report.find_runs`
+    returns them), per protocol.
+
+    Args:
+        runs: the runs, with ``protocol``, ``env``, ``algo`` and ``avg_return_last40``.
+        env_ids: gymnasium id of each task name (for the random policy's return).
+        reps: bootstrap replications.
+        seed: the bootstrap's random state.
+
+    Returns:
+        ``{protocol: {"tasks": {env: {algo: {"runs", "iqm", "mean"}}},
+        "probability_of_improvement": {env: {"<algo> > ppo": [p, lo, hi]}},
+        "aggregate": {...}, "normalisation": {env: {"random", "ppo"}}}}`` with every
+        interval as ``[point, low, high]``.
+    """
+    from rliable import library as rly
+    from rliable import metrics
+
+    out: dict = {}
+    for protocol in sorted({r.get("protocol", "modern") for r in runs}):
+        mine = [r for r in runs if r.get("protocol", "modern") == protocol]
+        envs = sorted({r["env"] for r in mine})
+        algos = sorted({r["algo"] for r in mine})
+        rng = np.random.RandomState(seed)
+        tasks: dict = {}
+        for env in envs:
+            tasks[env] = {}
+            for algo in algos:
+                x = _scores(mine, protocol, env, algo)
+                if len(x) == 0:
+                    continue
+                entry = {"runs": len(x)}
+                if len(x) > 1:
+                    point, ci = rly.get_interval_estimates(
+                        {algo: x[:, None]},
+                        lambda s: np.array([metrics.aggregate_iqm(s), metrics.aggregate_mean(s)]),
+                        reps=reps,
+                        random_state=rng,
+                    )
+                    entry["iqm"] = _interval(point[algo][0], ci[algo][:, 0])
+                    entry["mean"] = _interval(point[algo][1], ci[algo][:, 1])
+                else:
+                    entry["iqm"] = entry["mean"] = [float(x[0]), math.nan, math.nan]
+                tasks[env][algo] = entry
+        poi: dict = {}
+        for env in envs:
+            base = _scores(mine, protocol, env, BASELINE)
+            for algo in CHALLENGERS:
+                x = _scores(mine, protocol, env, algo)
+                if len(x) < 2 or len(base) < 2:
+                    continue
+                key = f"{algo},{BASELINE}"
+                point, ci = rly.get_interval_estimates(
+                    {key: (x[:, None], base[:, None])},
+                    metrics.probability_of_improvement,
+                    reps=reps,
+                    random_state=rng,
+                )
+                poi.setdefault(env, {})[f"{algo} > {BASELINE}"] = _interval(
+                    point[key], ci[key][:, 0]
+                )
+        # over tasks: normalised scores, the same number of runs on every task
+        norm = {}
+        for env in envs:
+            base = _scores(mine, protocol, env, BASELINE)
+            if len(base) and env in env_ids:
+                norm[env] = {
+                    "random": random_policy_return(env_ids[env]),
+                    "ppo": float(base.mean()),
+                }
+        aggregate: dict = {}
+        matrices: dict = {}
+        if len(norm) >= 1:
+            tasks_n = sorted(norm)
+            for algo in algos:
+                cols = [_scores(mine, protocol, env, algo) for env in tasks_n]
+                n = min(len(c) for c in cols)
+                if n < 2:
+                    continue
+                m = np.stack([
+                    (c[:n] - norm[e]["random"]) / (norm[e]["ppo"] - norm[e]["random"])
+                    for c, e in zip(cols, tasks_n)
+                ], axis=1)  # fmt: skip
+                matrices[algo] = m
+            if matrices:
+                point, ci = rly.get_interval_estimates(
+                    matrices,
+                    lambda s: np.array([metrics.aggregate_iqm(s), metrics.aggregate_mean(s)]),
+                    reps=reps,
+                    random_state=rng,
+                )
+                for algo in matrices:
+                    aggregate[algo] = {
+                        "runs_per_task": int(matrices[algo].shape[0]),
+                        "tasks": tasks_n,
+                        "normalised_iqm": _interval(point[algo][0], ci[algo][:, 0]),
+                        "normalised_mean": _interval(point[algo][1], ci[algo][:, 1]),
+                    }
+                if BASELINE in matrices:
+                    for algo in CHALLENGERS:
+                        if algo not in matrices:
+                            continue
+                        key = f"{algo},{BASELINE}"
+                        point, ci = rly.get_interval_estimates(
+                            {key: (matrices[algo], matrices[BASELINE])},
+                            metrics.probability_of_improvement,
+                            reps=reps,
+                            random_state=rng,
+                        )
+                        aggregate.setdefault("probability_of_improvement", {})[
+                            f"{algo} > {BASELINE}"
+                        ] = _interval(point[key], ci[key][:, 0])
+        out[protocol] = {
+            "tasks": tasks,
+            "probability_of_improvement": poi,
+            "aggregate": aggregate,
+            "normalisation": norm,
+            "_matrices": matrices,
+        }
+    return out
+
+
+def plot_statistics(stats: dict, out: Path) -> list[Path]:
+    """Performance profiles and probability-of-improvement plots, one pair per protocol."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from rliable import library as rly
+    from rliable import plot_utils
+
+    written = []
+    for protocol, s in stats.items():
+        matrices = s.get("_matrices") or {}
+        if matrices:
+            taus = np.linspace(-0.5, 2.0, 51)
+            profiles, cis = rly.create_performance_profile(matrices, taus, reps=500)
+            fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
+            plot_utils.plot_performance_profiles(
+                profiles, taus, performance_profile_cis=cis, ax=ax,
+                xlabel="PPO-normalised score (tau)",
+            )  # fmt: skip
+            ax.legend(list(matrices), fontsize=8, loc="upper right")
+            ax.set_title(f"performance profile, protocol={protocol}")
+            fig.tight_layout()
+            path = out / f"performance_profile_{protocol}.png"
+            fig.savefig(path)
+            plt.close(fig)
+            written.append(path)
+        pairs = {}
+        for env, entries in s["probability_of_improvement"].items():
+            for name, (p, lo, hi) in entries.items():
+                pairs[f"{name.split(' > ')[0]} ({env}),ppo"] = (p, lo, hi)
+        for name, (p, lo, hi) in s["aggregate"].get("probability_of_improvement", {}).items():
+            pairs[f"{name.split(' > ')[0]} (all tasks),ppo"] = (p, lo, hi)
+        if pairs:
+            fig, ax = plt.subplots(figsize=(6, 0.35 * len(pairs) + 1.2), dpi=120)
+            plot_utils.plot_probability_of_improvement(
+                {k: v[0] for k, v in pairs.items()},
+                {k: np.array([[v[1]], [v[2]]]) for k, v in pairs.items()},
+                ax=ax,
+            )
+            ax.set_title(f"P(run beats a PPO run), protocol={protocol}", fontsize=9)
+            fig.tight_layout()
+            path = out / f"probability_of_improvement_{protocol}.png"
+            fig.savefig(path)
+            plt.close(fig)
+            written.append(path)
+    return written
+
+
+def write_statistics(stats: dict, path: Path) -> None:
+    """``statistics.json``: everything but the score matrices."""
+    clean = {p: {k: v for k, v in s.items() if not k.startswith("_")} for p, s in stats.items()}
+    path.write_text(json.dumps(clean, indent=2, allow_nan=True) + "\n")
