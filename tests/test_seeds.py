@@ -55,6 +55,7 @@ def assert_rows_close(ours, theirs, rel=1e-4):
         ("hopper", "trgppo", []),
         ("hopper", "ppo", ["protocol=paper"]),
         ("cartpole", "trgppo", []),  # the per-batch discrete delta, per seed
+        ("hopper", "ppo_penalty", []),  # one adaptive beta per seed
     ],
 )
 def test_a_seed_in_a_batch_reproduces_its_solo_run(tmp_path, env, algo, extra):
@@ -189,7 +190,6 @@ def test_kl_to_clip_and_the_loss_give_each_seed_its_solo_bounds(env_name):
     "overrides,setting",
     [
         (["num_seeds=0"], "num_seeds"),
-        (["num_seeds=2", "algo=ppo_penalty"], "kl_penalty"),
         (["num_seeds=2", "collector.kind=torchrl"], "collector.kind"),
         (["num_seeds=2", "env=pong"], "Atari"),
     ],
@@ -228,3 +228,24 @@ def test_a_batched_run_resumes_after_sigkill_without_duplicated_rows(tmp_path):
         assert [int(r["iteration"]) for r in table] == list(range(1, 41))
         assert int(table[-1]["frames"]) == 10240
     assert rows(metrics[0])[-1]["loss_critic"] != rows(metrics[1])[-1]["loss_critic"]
+
+
+def test_the_kl_penalty_adapts_one_beta_per_seed():
+    import gymnasium as gym
+
+    from torchrl_trgppo.experiments.trainer import _SeedKLPENPPOLoss
+
+    env = gym.make("Hopper-v5")
+    actor, critic, _ = build_seed_actor_critic(
+        [0, 1], env.observation_space.shape, env.action_space
+    )
+    obs = torch.randn(2, 32, 11)
+    with torch.no_grad():
+        td = actor(TensorDict(observation=obs, batch_size=[2, 32]))
+    td["loc"][0] += 1.0  # seed 0's old policy far from its current one; seed 1's the same
+    td["advantage"] = torch.randn(2, 32, 1)
+    td["value_target"] = torch.randn(2, 32, 1)
+    loss = _SeedKLPENPPOLoss(actor, critic, num_seeds=2, dtarg=0.01, beta=1.0,
+                             reduction="none", normalize_advantage_exclude_dims=(0,))  # fmt: skip
+    loss(td)
+    assert loss.beta.flatten().tolist() == [2.0, 0.5]  # TorchRL's increment and decrement

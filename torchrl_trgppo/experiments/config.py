@@ -124,12 +124,6 @@ def _check_num_seeds(cfg) -> None:
             "num_seeds > 1 stacks MLP policies; the Atari CNN trains one seed per process "
             "(num_seeds=1, and hydra/launcher=cores for several)."
         )
-    if cfg.algo.loss == "kl_penalty":
-        raise ConfigError(
-            "num_seeds > 1 is not available for algo.loss=kl_penalty: TorchRL's KLPENPPOLoss "
-            "adapts one beta from the whole batch, which would mix the seeds; run its seeds "
-            "with num_seeds=1 (hydra/launcher=cores for several)."
-        )
     if cfg.collector.kind != "fast":
         raise ConfigError(
             f"num_seeds > 1 needs collector.kind=fast, got {cfg.collector.kind!r}: TorchRL's "

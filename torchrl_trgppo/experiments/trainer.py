@@ -144,6 +144,34 @@ class _SeedTRGClipPPOLoss(_PerSeedClipFraction, TRGClipPPOLoss):
         super().__init__(*args, **kwargs)
 
 
+class _SeedKLPENPPOLoss(KLPENPPOLoss):
+    """``KLPENPPOLoss`` with one adaptive beta per seed.
+
+    TorchRL's loss adapts one scalar beta from the minibatch's mean KL; here beta is
+    ``[N, 1, 1]`` (it scales each seed's ``[N, batch, 1]`` KL) and after the parent's
+    forward, which penalised with the betas before the step, each seed's beta takes the
+    step its own mean KL asks for (the parent's pooled step is discarded).
+    """
+
+    def __init__(self, *args, num_seeds: int, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.beta.data = torch.full((num_seeds, 1, 1), float(self.beta))
+
+    def forward(self, tensordict):
+        beta = self.beta.detach().clone()
+        out = super().forward(tensordict)
+        kl = out.get("kl")
+        mean_kl = kl.reshape(kl.shape[0], -1).mean(-1).reshape(beta.shape)
+        one = torch.ones_like(beta)
+        step = torch.where(
+            mean_kl > self.dtarg * 1.5,
+            one * self.increment,
+            torch.where(mean_kl < self.dtarg / 1.5, one * self.decrement, one),
+        )
+        self.beta.data.copy_(beta * step)
+        return out
+
+
 def clip_grad_norm_per_seed_(params: list[torch.Tensor], max_norm: float) -> torch.Tensor:
     """``torch.nn.utils.clip_grad_norm_`` for each seed of stacked parameters on its own.
 
@@ -273,11 +301,14 @@ class Trainer:
         self.kl_to_clip = None
         self.anneal_bounds = False
         eps = float(algo.clip_epsilon)
-        if algo.loss == "kl_penalty":  # one seed (validate_config): beta adapts per batch
-            common.pop("reduction")
-            common.pop("normalize_advantage_exclude_dims")
-            self.loss = KLPENPPOLoss(
-                self.actor, self.critic, dtarg=float(algo.dtarg), beta=float(algo.beta), **common
+        if algo.loss == "kl_penalty":
+            self.loss = _SeedKLPENPPOLoss(
+                self.actor,
+                self.critic,
+                num_seeds=n,
+                dtarg=float(algo.dtarg),
+                beta=float(algo.beta),
+                **common,
             )
         else:
             clip_value = eps if bool(ppo.clip_value) else None
