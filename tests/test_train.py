@@ -142,9 +142,22 @@ def test_stop_at_frames_then_resume_keeps_the_schedules(tmp_path):
     # the learning-rate annealing follows total_frames across the stop
     assert [r["lr"] for r in resumed] == [r["lr"] for r in straight]
     drop = lambda t: [{k: v for k, v in r.items() if k not in TIMING} for r in t]  # noqa: E731
-    # before the stop the two runs are the same run
-    assert drop(resumed[:2]) == drop(straight[:2])
-    assert [r["frames"] for r in resumed] == [r["frames"] for r in straight]
+    # an exact continuation: the running episodes, the simulator, the normalisation, the
+    # generators all go on where they stopped, so every row after the stop is the same
+    assert drop(resumed) == drop(straight)
+
+
+@pytest.mark.parametrize("extra", [["env=cartpole"], ["num_seeds=2", "protocol=paper"]])
+def test_resume_is_an_exact_continuation(tmp_path, extra):
+    common = ["env=hopper", "total_frames=1280", "checkpoint_every=256", *SMALL, *extra]
+    Trainer(cfg_for(*common, "stop_at_frames=512"), tmp_path / "a").run(progress=False)
+    Trainer(cfg_for(*common, "resume=true"), tmp_path / "a").run(progress=False)
+    Trainer(cfg_for(*common), tmp_path / "b").run(progress=False)
+    drop = lambda t: [{k: v for k, v in r.items() if k not in TIMING} for r in t]  # noqa: E731
+    for table in sorted((tmp_path / "b").rglob("metrics.csv")):
+        twin = tmp_path / "a" / table.relative_to(tmp_path / "b")
+        assert len(rows(table)) == 5
+        assert drop(rows(twin)) == drop(rows(table)), table
 
 
 def test_resume_restores_every_piece_of_state(tmp_path):

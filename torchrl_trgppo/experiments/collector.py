@@ -138,6 +138,27 @@ class GymCollector(BaseCollector):
         for env in self.envs:
             env.close()
 
+    def episodes(self) -> dict | None:
+        """The running episodes (each environment's state and the current observations),
+        for a checkpoint; ``None`` where an environment's state cannot be captured."""
+        from torchrl_trgppo.experiments.envs import episode_state
+
+        if self._obs is None:
+            return None
+        states = [episode_state(env) for env in self.envs]
+        if any(s is None for s in states):
+            return None
+        return {"envs": states, "observation": torch.from_numpy(self._obs.copy())}
+
+    def restore_episodes(self, episodes: dict) -> None:
+        """Continue the episodes :meth:`episodes` captured, exactly where they were."""
+        from torchrl_trgppo.experiments.envs import load_episode_state
+
+        self._reset()  # the wrappers want a reset before the first step
+        for env, state in zip(self.envs, episodes["envs"]):
+            load_episode_state(env, state)
+        self._obs = episodes["observation"].numpy().copy()
+
     def iterator(self) -> Iterator[TensorDictBase]:
         while self.total_frames < 0 or self.frames < self.total_frames:
             batch = self.rollout()

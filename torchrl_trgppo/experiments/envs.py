@@ -23,7 +23,9 @@ __all__ = [
     "BaselinesNormalize",
     "EnvSpec",
     "RawReturn",
+    "episode_state",
     "frozen_normalization_view",
+    "load_episode_state",
     "load_normalization_state",
     "make_gym_env",
     "normalization_state",
@@ -241,3 +243,68 @@ def load_normalization_state(env: gym.Env, state: dict[str, torch.Tensor]) -> No
             rms.var = state[f"{name}_var"].numpy().reshape(shape).copy()
             rms.count = float(state[f"{name}_count"])
     norm.ret = float(state.get("ret", torch.tensor(0.0)))
+
+
+def episode_state(env: gym.Env) -> dict | None:
+    """Everything an unfinished episode needs to go on exactly after a resume, as
+    checkpointable data, or ``None`` for an environment this cannot capture (Atari).
+
+    MuJoCo tasks: the simulator's full integration state (``mj_getState`` with
+    ``mjSTATE_INTEGRATION``: time, positions, velocities, actuators, warm start); classic
+    control: the task's ``state``; both: the environment's random generator (its next
+    reset), the time limit's step count, the running raw return and the normaliser's
+    running discounted return.
+    """
+    import json
+
+    u = env.unwrapped
+    out: dict = {}
+    if hasattr(u, "model") and hasattr(u, "data") and hasattr(u.data, "qpos"):
+        import mujoco
+
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(u.model, spec))
+        mujoco.mj_getState(u.model, u.data, state, spec)
+        out["mujoco"] = torch.from_numpy(state)
+    elif getattr(u, "state", None) is not None and not hasattr(u, "ale"):
+        out["state"] = torch.as_tensor(np.asarray(u.state, dtype=np.float64))
+        out["steps_beyond_terminated"] = getattr(u, "steps_beyond_terminated", None)
+    else:
+        return None
+    # 128-bit integers travel as text: weights_only loading takes plain data only
+    out["np_random"] = json.dumps(u.np_random.bit_generator.state)
+    limit = _find(env, gym.wrappers.TimeLimit)
+    out["elapsed_steps"] = None if limit is None else limit._elapsed_steps
+    raw = _find(env, RawReturn)
+    out["raw_return"] = (raw._ret, raw._len)
+    norm = _find(env, BaselinesNormalize)
+    out["norm_ret"] = None if norm is None else float(norm.ret)
+    return out
+
+
+def load_episode_state(env: gym.Env, state: dict) -> None:
+    """Put ``env`` back where :func:`episode_state` found it (after any reset)."""
+    import json
+
+    u = env.unwrapped
+    if "mujoco" in state:
+        import mujoco
+
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        mujoco.mj_setState(u.model, u.data, state["mujoco"].numpy().copy(), spec)
+        mujoco.mj_forward(u.model, u.data)
+    else:
+        u.state = state["state"].numpy().copy()
+        if state.get("steps_beyond_terminated", None) is not None or hasattr(
+            u, "steps_beyond_terminated"
+        ):
+            u.steps_beyond_terminated = state["steps_beyond_terminated"]
+    u.np_random.bit_generator.state = json.loads(state["np_random"])
+    limit = _find(env, gym.wrappers.TimeLimit)
+    if limit is not None and state["elapsed_steps"] is not None:
+        limit._elapsed_steps = state["elapsed_steps"]
+    raw = _find(env, RawReturn)
+    raw._ret, raw._len = state["raw_return"]
+    norm = _find(env, BaselinesNormalize)
+    if norm is not None and state["norm_ret"] is not None:
+        norm.ret = state["norm_ret"]

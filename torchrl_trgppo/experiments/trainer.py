@@ -392,6 +392,8 @@ class Trainer:
                 torch.tensor(list(r), dtype=torch.float64) for r in self.recent_returns
             ],
             "rng": [g.get_state() for g in self.generators],
+            # the episodes running now, to go on with them exactly (None: restart them)
+            "episodes": self.collector.episodes() if hasattr(self.collector, "episodes") else None,
             "seed": int(self.cfg.seed),
             "total_frames": self.total_frames,
         }
@@ -404,8 +406,6 @@ class Trainer:
         state = read_checkpoint(self.run_dir / CHECKPOINT)
         self.loss.load_state_dict(state["loss"])
         self.optim.load_state_dict(state["optimizer"])
-        for env, norm in zip(self.collector.envs, state["normalization"]):
-            load_normalization_state(env, norm)
         self.iteration = int(state["iteration"])
         self.frames = int(state["frames"])
         self.wall_time = float(state["wall_time"])
@@ -413,8 +413,17 @@ class Trainer:
             recent.extend(saved.tolist())
         for g, rng in zip(self.generators, state["rng"]):
             g.set_state(rng)
-        # the episodes running at the checkpoint are lost: restart them, reproducibly
-        self.collector.set_seed([s + 7919 * self.iteration for s in self.seeds])
+        episodes = state.get("episodes", None)
+        if episodes is not None and hasattr(self.collector, "restore_episodes"):
+            self.collector.restore_episodes(episodes)  # an exact continuation
+        else:
+            # episodes that could not be captured (Atari, TorchRL's collectors, older
+            # checkpoints) are restarted, reproducibly
+            self.collector.set_seed([s + 7919 * self.iteration for s in self.seeds])
+        # after the episodes: restoring them resets the environments, which would move
+        # the running statistics
+        for env, norm in zip(self.collector.envs, state["normalization"]):
+            load_normalization_state(env, norm)
         self.collector.frames = self.frames * self.num_seeds
         for d in self.seed_dirs:
             _truncate_csv(d / "metrics.csv", self.iteration)
