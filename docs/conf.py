@@ -16,6 +16,7 @@ extensions = [
     "sphinx.ext.autodoc",
     "sphinx.ext.napoleon",
     "sphinx.ext.mathjax",
+    "sphinx-mathjax-offline",  # MathJax served from the built site: readable offline
     "sphinx.ext.viewcode",
     "sphinx.ext.intersphinx",
 ]
@@ -31,7 +32,7 @@ intersphinx_mapping = {}
 html_theme = "furo"
 html_title = "torchrl-trgppo"
 exclude_patterns = ["_build"]
-suppress_warnings = ["autodoc.import_object"]
+
 
 # the overview figure is drawn from the package's own functions at every build
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "_scripts"))

@@ -72,10 +72,11 @@ def rliable_statistics(runs: list[dict], env_ids: dict[str, str], reps: int = 20
         seed: the bootstrap's random state.
 
     Returns:
-        ``{protocol: {"tasks": {env: {algo: {"runs", "iqm", "mean"}}},
-        "probability_of_improvement": {env: {"<algo> > ppo": [p, lo, hi]}},
-        "aggregate": {...}, "normalisation": {env: {"random", "ppo"}}}}`` with every
-        interval as ``[point, low, high]``.
+        One entry per protocol, each with ``tasks`` (per task and algorithm: ``runs``,
+        ``iqm``, ``mean``), ``probability_of_improvement`` (per task: ``"<algo> > ppo"``),
+        ``aggregate`` (over PPO-normalised tasks) and ``normalisation`` (per task: the
+        random policy's and PPO's mean return); every interval is
+        ``[point, low, high]``.
     """
     from rliable import library as rly
     from rliable import metrics
