@@ -122,7 +122,9 @@ def _check_num_seeds(cfg) -> None:
     if cfg.env.kind == "atari":
         raise ConfigError(
             "num_seeds > 1 stacks MLP policies; the Atari CNN trains one seed per process "
-            "(num_seeds=1, and hydra/launcher=cores for several)."
+            "(num_seeds=1, and hydra/launcher=cores for several): its update is arithmetic, "
+            "not per-call overhead (a 256-frame minibatch costs about 80 times one frame's "
+            "call), so stacking seeds would not pay on a CPU."
         )
     if cfg.collector.kind != "fast":
         raise ConfigError(
