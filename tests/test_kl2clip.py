@@ -573,3 +573,15 @@ def test_nan_and_out_of_range_inputs_are_never_silent():
         truncate_log_bounds(torch.zeros(2), torch.zeros(2), torch.tensor([0.1, 0.2]))
     with pytest.raises(ValueError, match="shape"):
         truncate_log_bounds(torch.zeros(2), torch.zeros(3), 0.2)
+
+
+@pytest.mark.parametrize("method", ["exact", "isotropic"])
+def test_the_newton_steps_never_leave_the_family_domain(method):
+    """Large deltas and far tails make plain Newton overshoot past the family's pole
+    (NaN); the safeguard bisects inside the bracket instead."""
+    torch.manual_seed(0)
+    z = torch.cat([torch.randn(500, 3) * s for s in (0.1, 1.0, 5.0, 30.0)]).double()
+    for delta in (0.001, 0.3, 2.0):
+        low, high = gaussian_log_bounds(z, delta, method)
+        assert torch.isfinite(low).all() and torch.isfinite(high).all(), delta
+        assert (low < 0).all() and (high > 0).all()
