@@ -358,6 +358,20 @@ def write_summary_csv(runs: list[dict], out: Path) -> None:
             w.writerow({k: r.get(k, "modern" if k == "protocol" else None) for k in fields})
 
 
+def _mean_band(y: np.ndarray, reps: int = 1000, seed: int = 0):
+    """Mean over seeds (rows) per iteration and its 95% percentile-bootstrap interval
+    over seeds (``[nan, nan]`` bands with a single seed)."""
+    rng = np.random.default_rng(seed)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean = np.nanmean(y, 0)
+        if len(y) < 2:
+            return mean, mean, mean
+        boot = np.nanmean(y[rng.integers(0, len(y), (reps, len(y)))], 1)
+        low, high = np.nanpercentile(boot, [2.5, 97.5], axis=0)
+    return mean, low, high
+
+
 def plot_figures(runs: list[dict], out: Path) -> list[Path]:
     """The paper's figures: return, entropy, upper clipping range and max KL per update."""
     import matplotlib
@@ -388,18 +402,18 @@ def plot_figures(runs: list[dict], out: Path) -> list[Path]:
                 n = min(len(r["metrics"]["frames"]) for r in rs)
                 x = rs[0]["metrics"]["frames"][:n]
                 y = np.stack([r["metrics"][key][:n] for r in rs])
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", RuntimeWarning)
-                    mean, std = np.nanmean(y, 0), np.nanstd(y, 0)
+                mean, low, high = _mean_band(y)
                 tag = f"{algo} [{protocol}]" if several else algo
                 ax.plot(x, mean, lw=1.3, label=f"{tag} ({len(rs)})")
-                ax.fill_between(x, mean - std, mean + std, alpha=0.2)
+                ax.fill_between(x, low, high, alpha=0.2)
             if key == "kl_max":
                 ax.set_yscale("log")
             ax.set_title(env, fontsize=9)
             ax.set_xlabel("frames")
-            ax.legend(fontsize=7)  # on every panel: each task may hold other algorithms
-        axes[0][0].set_ylabel(label)
+            if ax.get_legend_handles_labels()[0]:
+                ax.legend(fontsize=7)  # on every panel: each task may hold other algorithms
+        axes[0][0].set_ylabel(label, fontsize=8)
+        fig.suptitle("mean over seeds, 95% bootstrap interval over seeds", fontsize=8)
         fig.tight_layout()
         fig.savefig(out / name)
         plt.close(fig)
