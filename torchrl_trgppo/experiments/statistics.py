@@ -203,9 +203,10 @@ def plot_statistics(stats: dict, out: Path) -> list[Path]:
             fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
             plot_utils.plot_performance_profiles(
                 profiles, taus, performance_profile_cis=cis, ax=ax,
-                xlabel="PPO-normalised score (tau)",
+                xlabel="PPO-normalised score (tau)", labelsize=9, ticklabelsize=8,
             )  # fmt: skip
-            ax.legend(list(matrices), fontsize=8, loc="upper right")
+            # one line per algorithm, in the dict's order (the bands carry no label)
+            ax.legend(ax.get_lines()[: len(profiles)], list(profiles), fontsize=8)
             ax.set_title(f"performance profile, protocol={protocol}")
             fig.tight_layout()
             path = out / f"performance_profile_{protocol}.png"
@@ -219,14 +220,14 @@ def plot_statistics(stats: dict, out: Path) -> list[Path]:
         for name, (p, lo, hi) in s["aggregate"].get("probability_of_improvement", {}).items():
             pairs[f"{name.split(' > ')[0]} (all tasks),ppo"] = (p, lo, hi)
         if pairs:
-            fig, ax = plt.subplots(figsize=(6, 0.35 * len(pairs) + 1.2), dpi=120)
+            fig, ax = plt.subplots(figsize=(7, 0.4 * len(pairs) + 1.6), dpi=120)
             plot_utils.plot_probability_of_improvement(
                 {k: v[0] for k, v in pairs.items()},
                 {k: np.array([[v[1]], [v[2]]]) for k, v in pairs.items()},
-                ax=ax,
-            )
-            ax.set_title(f"P(run beats a PPO run), protocol={protocol}", fontsize=9)
-            fig.tight_layout()
+                ax=ax, labelsize=9, ticklabelsize=8,
+            )  # fmt: skip
+            fig.suptitle(f"P(a run beats a PPO run), protocol={protocol}, 95% CI", fontsize=9)
+            fig.tight_layout(rect=(0, 0, 1, 0.88))
             path = out / f"probability_of_improvement_{protocol}.png"
             fig.savefig(path)
             plt.close(fig)
