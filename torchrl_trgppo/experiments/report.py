@@ -223,13 +223,14 @@ def plot_learning_curve(metrics_csv, out_png, title: str = "", threshold=None) -
 
 # the paper's Table 1 (TRGPPO / PPO, 1M frames; Humanoid 20M): timesteps to threshold
 # (x1000) and average return over the last 40% of training
+# The paper's Table 1: (timesteps to threshold x1000, averaged reward) per column
 PAPER_TABLE = {
-    "humanoid": {"trgppo": (4653, 7074.9), "ppo": (7241, 6620.9)},
-    "reacher": {"trgppo": (201, -7.9), "ppo": (178, -6.7)},
-    "swimmer": {"trgppo": (353, 101.9), "ppo": (564, 100.1)},
-    "halfcheetah": {"trgppo": (117, 4986.1), "ppo": (148, 4600.2)},
-    "hopper": {"trgppo": (168, 3200.5), "ppo": (267, 2848.9)},
-    "walker2d": {"trgppo": (269, 3886.8), "ppo": (454, 3276.2)},
+    "humanoid": {"trgppo": (4653, 7074.9), "ppo": (7241, 6620.9), "ppo_penalty": (13096, 3612.3)},
+    "reacher": {"trgppo": (201, -7.9), "ppo": (178, -6.7), "ppo_penalty": (301, -6.8)},
+    "swimmer": {"trgppo": (353, 101.9), "ppo": (564, 100.1), "ppo_penalty": (507, 94.1)},
+    "halfcheetah": {"trgppo": (117, 4986.1), "ppo": (148, 4600.2), "ppo_penalty": (220, 4868.3)},
+    "hopper": {"trgppo": (168, 3200.5), "ppo": (267, 2848.9), "ppo_penalty": (188, 3018.7)},
+    "walker2d": {"trgppo": (269, 3886.8), "ppo": (454, 3276.2), "ppo_penalty": (393, 3524.0)},
 }
 
 
@@ -341,8 +342,8 @@ def _paper_column(algo: str) -> str | None:
     # which of the paper's columns an algorithm is compared with
     if algo.startswith("trgppo"):
         return "trgppo"
-    if algo == "ppo":
-        return "ppo"
+    if algo in ("ppo", "ppo_penalty"):
+        return algo
     return None
 
 
@@ -435,14 +436,20 @@ def write_readme(runs: list[dict], out: Path, table: str, command: str | None = 
     frames = sorted({int(r["frames"]) for r in runs})
     frames_s = f"{frames[0]:,}" if len(frames) == 1 else f"{frames[0]:,} to {frames[-1]:,}"
     paper = [
-        "| task | TRGPPO timesteps (x1000) | PPO timesteps (x1000) | TRGPPO return | PPO return |",
-        "|---|---|---|---|---|",
+        "| task | timesteps (x1000): TRGPPO | PPO | PPO-penalty | return: TRGPPO | PPO "
+        "| PPO-penalty |",
+        "|---|---|---|---|---|---|---|",
     ]
     for env in envs:
         p = PAPER_TABLE.get(env)
         if p:
+            cols = ("trgppo", "ppo", "ppo_penalty")
             paper.append(
-                f"| {env} | {p['trgppo'][0]} | {p['ppo'][0]} | {p['trgppo'][1]} | {p['ppo'][1]} |"
+                f"| {env} | "
+                + " | ".join(str(p[c][0]) for c in cols)
+                + " | "
+                + " | ".join(str(p[c][1]) for c in cols)
+                + " |"
             )
     text = f"""# MuJoCo results, measured here
 
