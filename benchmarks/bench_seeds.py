@@ -24,7 +24,6 @@ import cProfile
 import csv
 import pstats
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -33,16 +32,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from bench_throughput import SB3_SCRIPT  # noqa: E402
-
-
-def timed(cmd) -> float:
-    start = time.perf_counter()
-    out = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
-    elapsed = time.perf_counter() - start
-    if out.returncode:
-        sys.exit(f"{cmd[:4]} failed:\n{out.stderr[-3000:]}")
-    return elapsed
+from bench_throughput import SB3_SCRIPT, timed  # noqa: E402
 
 
 def train_cmd(algo: str, frames: int, seeds: int, run_dir: Path) -> list[str]:
