@@ -86,6 +86,7 @@ def main(argv=None) -> None:
     common = {"entropy_coeff": 0.0, "critic_coeff": 1.0, "loss_critic_type": "l2"}
     ppo = ClipPPOLoss(actor, critic, clip_epsilon=0.2, **common)
     trg = TRGClipPPOLoss(actor, critic, clip_epsilon=0.2, **common)
+    trg_stats = TRGClipPPOLoss(actor, critic, clip_epsilon=0.2, log_statistics=True, **common)
     kl_to_clip = KLToClip(actor, clip_epsilon=0.2)
     with_bounds = kl_to_clip(batch.clone())
     keys = [*trg.in_keys, "advantage", "value_target"]
@@ -106,6 +107,8 @@ def main(argv=None) -> None:
         "ClipPPOLoss": (ppo, plain),
         "TRGClipPPOLoss": (trg, plain),
         "TRGClipPPOLoss + KLToClip": (trg, bounded),
+        "TRGClipPPOLoss, statistics": (trg_stats, plain),
+        "TRGClipPPOLoss + KLToClip, statistics": (trg_stats, bounded),
     }
     if not args.no_compile:
         ppo_c = ClipPPOLoss(actor, critic, clip_epsilon=0.2, **common)
@@ -132,7 +135,10 @@ def main(argv=None) -> None:
         ("ClipPPOLoss", "ClipPPOLoss", 0.0, "1.00"),
         ("TRGClipPPOLoss (no KLToClip)", "TRGClipPPOLoss", 0.0, "<= 1.25 (target 1.10)"),
         ("TRGClipPPOLoss + KLToClip", "TRGClipPPOLoss + KLToClip", kl, "<= 1.05"),
-    ]
+        ("TRGClipPPOLoss, log_statistics=True", "TRGClipPPOLoss, statistics", 0.0, ""),
+        ("TRGClipPPOLoss + KLToClip, log_statistics=True",
+         "TRGClipPPOLoss + KLToClip, statistics", kl, ""),
+    ]  # fmt: skip
     if not args.no_compile:
         rows += [
             ("compiled TRGClipPPOLoss", "TRGClipPPOLoss, compiled", 0.0, "<= 1.10"),

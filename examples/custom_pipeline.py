@@ -94,8 +94,9 @@ def train(
         batch_size=minibatch,
     )
     loss_fn = TRGClipPPOLoss(
-        actor, critic, delta=delta, clip_epsilon=0.2, entropy_coeff=0.0, loss_critic_type="l2"
-    )
+        actor, critic, delta=delta, clip_epsilon=0.2, entropy_coeff=0.0, loss_critic_type="l2",
+        log_statistics=True,  # the clipping-range and KL statistics printed below
+    )  # fmt: skip
     optim = torch.optim.Adam(loss_fn.parameters(), lr=lr)
 
     returns, n_batches = [], frames // frames_per_batch

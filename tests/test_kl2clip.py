@@ -209,7 +209,7 @@ def test_gaussian_kl_at_bounds_equals_delta():
     rng = np.random.default_rng(1)
     z = torch.tensor(rng.normal(size=(64, 6)) * 2)
     delta = 0.04
-    for tau in kl2clip._gaussian_roots(z * z, torch.full((64,), delta, dtype=z.dtype)):
+    for tau in kl2clip._gaussian_roots(z * z, torch.full((64,), delta, dtype=z.dtype), 3):
         torch.testing.assert_close(
             gaussian_family_kl(tau, z), torch.full((64,), delta, dtype=z.dtype)
         )
@@ -222,29 +222,73 @@ def test_gaussian_kl_at_bounds_equals_delta():
 
 
 @pytest.mark.parametrize("delta", [1e-4, 0.05, 0.3])
-def test_newton_converges_within_budget(delta, monkeypatch):
-    """The solvers' fixed steps are enough: fewer give the same answer (Gaussian: one
-    fewer to 1e-6, the scipy tests' tolerance; the others: two fewer to 1e-9)."""
-    rng = np.random.default_rng(2)
-    z = torch.tensor(rng.normal(size=(512, 6)) * rng.uniform(0, 10, size=(512, 1)))
+def test_discrete_newton_converges_within_budget(delta, monkeypatch):
+    """The discrete solver's fixed steps are enough: two fewer agree to 1e-9."""
     lp = torch.tensor(PS, dtype=torch.float64).log()
-    ref_delta = min(delta, 0.1 * 6)  # method="reference" is defined up to delta/d = 0.18
-
-    def solve():
-        return (
-            *gaussian_log_bounds(z, delta),
-            *gaussian_log_bounds(z, delta, "isotropic"),
-            *gaussian_log_bounds(z, ref_delta, "reference"),
-            *discrete_log_bounds(lp, delta),
-        )
-
-    full = solve()
-    monkeypatch.setattr(kl2clip, "_GAUSSIAN_NEWTON_STEPS", kl2clip._GAUSSIAN_NEWTON_STEPS - 1)
-    monkeypatch.setattr(kl2clip, "_REFERENCE_NEWTON_STEPS", kl2clip._REFERENCE_NEWTON_STEPS - 2)
+    full = discrete_log_bounds(lp, delta)
     monkeypatch.setattr(kl2clip, "_DISCRETE_NEWTON_STEPS", kl2clip._DISCRETE_NEWTON_STEPS - 2)
-    fewer = solve()
-    for i, (a, b) in enumerate(zip(full, fewer)):
-        torch.testing.assert_close(a, b, rtol=1e-6 if i < 4 else 1e-9, atol=0)
+    for a, b in zip(full, discrete_log_bounds(lp, delta)):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=0)
+
+
+def _hard_z(d: int, seed: int) -> torch.Tensor:
+    """Whitened samples a policy draws, far tails up to 1e6, zeros, one large coordinate
+    among tiny ones and equal coordinates: where each regime of the solver is slowest."""
+    g = torch.Generator().manual_seed(seed)
+    tails = torch.randn(600, d, generator=g, dtype=torch.float64)
+    tails = tails * torch.logspace(-6, 6, 600, dtype=torch.float64).unsqueeze(-1)
+    one_big = torch.zeros(40, d, dtype=torch.float64)
+    one_big[:, 0] = torch.logspace(-8, 2, 40, dtype=torch.float64)
+    equal = torch.ones(40, d, dtype=torch.float64) * torch.logspace(-3, 2, 40).unsqueeze(-1)
+    return torch.cat([torch.randn(400, d, generator=g), tails, torch.zeros(2, d), one_big,
+                      equal.double()])  # fmt: skip
+
+
+@pytest.mark.parametrize("method", ["exact", "reference"])
+def test_gaussian_steps_table(method):
+    """Each row of the Newton-steps table reaches 1e-9 of the converged bound at its
+    largest delta (the slowest) and inside it, for d from 1 to 100 (the reductions solve
+    d = 1). Fails if a row's steps are cut or the solver converges more slowly."""
+    table = kl2clip._REFERENCE_STEPS if method == "reference" else kl2clip._GAUSSIAN_STEPS
+    roots = kl2clip._reverse_roots if method == "reference" else kl2clip._gaussian_roots
+    ratio = (
+        kl2clip._reverse_family_log_ratio
+        if method == "reference"
+        else kl2clip._gaussian_family_log_ratio
+    )
+    c = kl2clip._constants(torch.float64, "cpu")
+    dims = (1,) if method == "reference" else (1, 3, 17, 100)
+    for top, steps in table:
+        for delta in (top, top / 3):
+            for d in dims:
+                z2 = _hard_z(d, seed=d).pow(2).clamp(max=1e12)
+                dl = torch.tensor(delta, dtype=torch.float64)
+                sides = z2.expand(2, *z2.shape)
+                converged = ratio(roots(z2, dl, 60), sides, c)
+                got = ratio(roots(z2, dl, steps), sides, c)
+                err = ((got - converged).abs() / converged.abs()).max().item()
+                assert err < 1e-9, (method, delta, d, steps, err)
+
+
+def test_gaussian_bounds_are_accurate_for_large_delta():
+    """Up to delta = 10 the bounds' KL equals delta (a wide trust region takes more
+    steps, chosen from the delta); beyond it the bounds refuse, by name."""
+    z = _hard_z(3, seed=7)
+    for delta in (0.3, 2.0, 10.0):
+        tau = kl2clip._gaussian_roots(
+            z * z, torch.tensor(delta, dtype=torch.float64),
+            next(n for top, n in kl2clip._GAUSSIAN_STEPS if delta <= top),
+        )  # fmt: skip
+        kl = gaussian_family_kl(tau, z)
+        torch.testing.assert_close(kl, torch.full_like(kl, delta), rtol=1e-9, atol=0)
+        low, high = gaussian_log_bounds(z, delta)
+        assert torch.isfinite(low).all() and (low < 0).all() and (high > 0).all()
+    with pytest.raises(ValueError, match="delta"):
+        gaussian_log_bounds(z, 10.5)
+    with pytest.raises(ValueError, match="delta"):
+        gaussian_log_bounds(z, torch.tensor(10.5, dtype=torch.float64))
+    with pytest.raises(ValueError, match="per action dimension"):
+        gaussian_log_bounds(z, 40.0, "isotropic")
 
 
 def test_gaussian_limits_and_dtypes():

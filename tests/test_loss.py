@@ -102,7 +102,7 @@ def test_vanishing_trust_region_equals_clip_ppo(kind):
     perturb(actor)
     value = critic()
     ppo = ClipPPOLoss(actor, value, clip_epsilon=0.2)
-    trg = TRGClipPPOLoss(actor, value, clip_epsilon=0.2, delta=1e-12)
+    trg = TRGClipPPOLoss(actor, value, log_statistics=True, clip_epsilon=0.2, delta=1e-12)
     out_p, g_p = grads(ppo, td)
     out_t, g_t = grads(trg, td)
     assert 0 < out_p["clip_fraction"] < 1  # the test clips something
@@ -122,7 +122,9 @@ def test_never_clips_more_than_ppo(kind, side):
     td = batch(actor)
     perturb(actor, scale=0.05)
     ppo = ClipPPOLoss(actor, critic(), clip_epsilon=0.2)
-    trg = TRGClipPPOLoss(actor, critic(), clip_epsilon=0.2, delta="auto", delta_side=side)
+    trg = TRGClipPPOLoss(
+        actor, critic(), log_statistics=True, clip_epsilon=0.2, delta="auto", delta_side=side
+    )
     clip_ppo = ppo(td)["clip_fraction"]
     assert 0.1 < clip_ppo < 0.9
     out = trg(td)
@@ -204,16 +206,24 @@ def test_klto_clip_equals_in_loss_bounds(kind, delta):
     else:
         actor = categorical_actor(MaskedCategorical)
     td = batch(actor)
-    trg = TRGClipPPOLoss(actor, critic(), delta=delta)
+    trg = TRGClipPPOLoss(actor, critic(), log_statistics=True, delta=delta)
     computed = trg(td.clone())
     KLToClip(actor, delta=delta)(td)
     from_keys = trg(td)
     for key in ("loss_objective", "clip_upper_mean", "clip_lower_min", "clip_fraction"):
         torch.testing.assert_close(from_keys[key], computed[key])
     bare = td.exclude("clip_log_low", "clip_log_high")
-    log_low, log_high = trg._bounds(bare, trg_old(trg, td), bare.keys(True))
-    torch.testing.assert_close(log_low, td["clip_log_low"])
-    torch.testing.assert_close(log_high, td["clip_log_high"])
+    from torchrl_trgppo.bounds import stored_gaussian_params
+
+    # both of the loss's own paths: the rebuilt distribution and the stored loc/scale
+    params = stored_gaussian_params(trg.actor_network, bare)
+    assert (params is not None) == (kind == "tanh_normal")
+    for old_dist, old_params in ((trg_old(trg, td), None), (None, params)):
+        if old_dist is None and old_params is None:
+            continue
+        log_low, log_high = trg._bounds(bare, old_dist, old_params, bare.keys(True))
+        torch.testing.assert_close(log_low, td["clip_log_low"])
+        torch.testing.assert_close(log_high, td["clip_log_high"])
 
 
 def trg_old(loss, td):
@@ -272,7 +282,7 @@ def test_clip_ppo_features_keep_working():
         out = loss(td_raw.clone())
         assert torch.isfinite(out["loss_objective"])
     # set_keys for renamed entries, bounds included
-    trg = TRGClipPPOLoss(actor, critic(), delta=0.05)
+    trg = TRGClipPPOLoss(actor, critic(), log_statistics=True, delta=0.05)
     trg.set_keys(advantage="adv", log_low="lo", log_high="hi")
     td2 = td.rename_key_("advantage", "adv")
     KLToClip(actor, delta=0.05).set_keys(log_low="lo", log_high="hi")(td2)
@@ -280,11 +290,30 @@ def test_clip_ppo_features_keep_working():
     assert "clip_upper_mean" in trg.out_keys and "kl_max" in trg.out_keys
 
 
+def test_statistics_are_opt_in_and_change_nothing_else():
+    """By default the loss adds no statistics (they cost about a tenth of a minibatch);
+    with log_statistics=True it adds them and every other output is the same."""
+    actor = gaussian_actor()
+    td = batch(actor)
+    plain = TRGClipPPOLoss(actor, critic(), delta=0.05)
+    stats = TRGClipPPOLoss(actor, critic(), delta=0.05, log_statistics=True)
+    torch.manual_seed(0)  # TanhNormal's entropy is a sampled estimate
+    out_plain = plain(td.clone())
+    torch.manual_seed(0)
+    out_stats = stats(td.clone())
+    added = {"clip_upper_mean", "clip_upper_max", "clip_lower_mean", "clip_lower_min",
+             "clip_wider_fraction", "kl_mean", "kl_max"}  # fmt: skip
+    assert not added & set(plain.out_keys) and not added & set(out_plain.keys())
+    assert added <= set(stats.out_keys) and added <= set(out_stats.keys())
+    for key in out_plain.keys():
+        torch.testing.assert_close(out_plain[key], out_stats[key], rtol=0, atol=0)
+
+
 def test_kl_statistics_are_exact():
     actor = categorical_actor()
     td = batch(actor)
     perturb(actor, 0.2)
-    out = TRGClipPPOLoss(actor, critic(), delta=0.02)(td)
+    out = TRGClipPPOLoss(actor, critic(), log_statistics=True, delta=0.02)(td)
     old = torch.distributions.Categorical(logits=td["logits"])
     with torch.no_grad():
         new = torch.distributions.Categorical(logits=actor(td.clone())["logits"])
@@ -296,7 +325,7 @@ def test_kl_statistics_are_exact():
 def test_errors_name_what_is_missing():
     actor = gaussian_actor()
     td = batch(actor)
-    trg = TRGClipPPOLoss(actor, critic(), delta=0.05)
+    trg = TRGClipPPOLoss(actor, critic(), log_statistics=True, delta=0.05)
     with pytest.raises(KeyError, match="scale"):
         trg(td.exclude("scale"))
     with pytest.raises(KeyError, match="clip_log_high"):
@@ -320,8 +349,10 @@ def test_errors_name_what_is_missing():
         KLToClip(nn.Linear(2, 2))
     nan_td = td.clone()
     nan_td["loc"][0, 0] = math.nan
-    with pytest.raises(ValueError, match="z"):
+    with pytest.raises(ValueError, match="loc or scale"):
         KLToClip(actor, delta=0.05)(nan_td)
+    with pytest.raises(ValueError, match="loc or scale"):
+        TRGClipPPOLoss(actor, critic(), delta=0.05)(nan_td)
     with pytest.raises(KeyError, match="advantage"):
         cat = categorical_actor()
         KLToClip(cat, delta="auto")(batch(cat).exclude("advantage"))
@@ -385,7 +416,7 @@ def test_reference_method_does_not_truncate():
     actor = gaussian_actor(IndependentNormal)
     td = batch(actor)
     perturb(actor, scale=0.05)
-    trg = TRGClipPPOLoss(actor, critic(), clip_epsilon=0.2, method="reference")
+    trg = TRGClipPPOLoss(actor, critic(), log_statistics=True, clip_epsilon=0.2, method="reference")
     assert trg.truncate is False
     out = trg(td)
     assert out["clip_lower_min"] < 0.8  # far from the mode wider than PPO's ...
@@ -400,7 +431,7 @@ def test_reference_method_does_not_truncate():
         trg(td)["clip_lower_mean"], out["clip_lower_mean"]
     )  # the loss reads the module's bounds unchanged
     # opting back in to the truncation
-    out_t = TRGClipPPOLoss(actor, critic(), method="reference", truncate=True)(
+    out_t = TRGClipPPOLoss(actor, critic(), log_statistics=True, method="reference", truncate=True)(
         td.exclude("clip_log_low", "clip_log_high")
     )
     assert out_t["clip_lower_mean"] <= 0.8 + 1e-6
@@ -474,7 +505,7 @@ def test_annealed_clip_epsilon_reaching_zero(kind):
     """TorchRL's scripts anneal loss.clip_epsilon in place; at 0 the range is PPO's, [1, 1]."""
     actor = torchrl_script_actor(kind)
     td = collected(actor)
-    loss = TRGClipPPOLoss(actor, critic(), clip_epsilon=0.2, delta="auto")
+    loss = TRGClipPPOLoss(actor, critic(), log_statistics=True, clip_epsilon=0.2, delta="auto")
     ppo = ClipPPOLoss(actor, critic(), clip_epsilon=0.2)
     kl_to_clip = KLToClip(actor, clip_epsilon=loss.clip_epsilon)  # shares the schedule
     for alpha in (1.0, 0.5, 1e-4, 0.0):
@@ -527,8 +558,10 @@ def test_compiles_with_fullgraph(kind):
     # TorchRL 0.15's own ClipPPOLoss breaks the graph in the entropy of a OneHotCategorical
     # (sample_and_log_prob on _one_hot_wrapper): compare without the entropy term there
     kw = {"clip_epsilon": 0.2, "validate": False, "entropy_bonus": kind == "mujoco"}
-    eager = TRGClipPPOLoss(actor, critic(), **kw)
-    compiled = torch.compile(TRGClipPPOLoss(actor, critic(), **kw), fullgraph=True)
+    eager = TRGClipPPOLoss(actor, critic(), log_statistics=True, **kw)
+    compiled = torch.compile(
+        TRGClipPPOLoss(actor, critic(), log_statistics=True, **kw), fullgraph=True
+    )
     keys = ("loss_objective", "loss_critic", "clip_upper_mean", "kl_max")
     a, b = eager(td.clone()), compiled(td.clone())
     for key in keys:
@@ -562,7 +595,7 @@ def test_statistics_read_the_old_parameters_without_rebuilding(dist_class, kwarg
         torch.testing.assert_close(params[1], scale)
     KLToClip(actor)(td)
     perturb(actor, 0.05)
-    out = TRGClipPPOLoss(actor, critic())(td)
+    out = TRGClipPPOLoss(actor, critic(), log_statistics=True)(td)
     new = actor.get_dist(td.clone(False))
     kl = policy_kl(old_distribution(actor, td), new)
     torch.testing.assert_close(out["kl_max"], kl.max())
@@ -624,7 +657,7 @@ def test_kl_to_clip_truncates_to_ppo_unless_told_not_to():
 def test_the_loss_statistics_are_the_max_and_mean_they_are_named():
     actor, value = gaussian_actor(), critic()
     td = KLToClip(actor, delta=0.05)(batch(actor))
-    out = TRGClipPPOLoss(actor, value, delta=0.05)(td)
+    out = TRGClipPPOLoss(actor, value, log_statistics=True, delta=0.05)(td)
     high, low = td["clip_log_high"].exp(), td["clip_log_low"].exp()
     torch.testing.assert_close(out["clip_upper_max"], high.max())
     torch.testing.assert_close(out["clip_upper_mean"], high.mean())

@@ -9,6 +9,9 @@ resolving ``delta="auto"``, and the bounds of a batch of stored samples.
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import (
@@ -16,12 +19,15 @@ from tensordict.nn import (
     ProbabilisticTensorDictModule,
     ProbabilisticTensorDictSequential,
 )
+from tensordict.utils import NestedKey
 from torch import distributions as D
 from torchrl.modules.distributions import IndependentNormal, TanhNormal
 
 from torchrl_trgppo.kl2clip import (
     DELTA_SIDES,
     GAUSSIAN_METHODS,
+    _gaussian_log_ratio,
+    _truncation_limits,
     discrete_delta_from_epsilon,
     discrete_log_bounds,
     gaussian_delta_from_epsilon,
@@ -30,20 +36,25 @@ from torchrl_trgppo.kl2clip import (
 )
 
 __all__ = [
+    "StoredGaussian",
     "anneal_log_bounds",
     "check_seed_dims",
     "check_trgppo_settings",
     "default_truncate",
     "diag_gaussian_kl",
     "gaussian_parts",
+    "gaussian_sample_log_bounds",
     "is_discrete",
     "old_distribution",
     "policy_kl",
     "prob_module",
     "reject_composite",
     "resolve_delta",
+    "squash_limits",
+    "stored_gaussian",
     "stored_gaussian_params",
     "trgppo_log_bounds",
+    "whiten",
     "whiten_action",
 ]
 
@@ -90,15 +101,44 @@ def whiten_action(dist: D.Distribution, action: torch.Tensor) -> torch.Tensor:
         ``z`` of shape ``B + [d]`` in ``action``'s dtype.
     """
     loc, scale, squash = gaussian_parts(dist)
+    if squash is None:
+        return whiten(action, loc, scale).to(action.dtype)
+    limits = squash_limits(squash.low, squash.high, action.device)
+    return whiten(action, loc, scale, squash=True, limits=limits).to(action.dtype)
+
+
+def squash_limits(low, high, device=None):
+    """``(mid, half)`` of a tanh squash to ``[low, high]``, float64, or None for (-1, 1).
+
+    Numbers stay numbers (an op with a number costs no tensor), tensors become float64.
+    """
+    if not isinstance(low, torch.Tensor) and not isinstance(high, torch.Tensor):
+        low, high = float(low), float(high)
+        if low == -1.0 and high == 1.0:
+            return None
+        return (high + low) / 2, (high - low) / 2
+    low = torch.as_tensor(low, device=device).to(torch.float64)
+    high = torch.as_tensor(high, device=device).to(torch.float64)
+    if not torch.compiler.is_compiling() and bool(((low == -1) & (high == 1)).all()):
+        return None
+    return (high + low) / 2, (high - low) / 2
+
+
+def whiten(action, loc, scale, squash: bool = False, limits=None) -> torch.Tensor:
+    """``z = (x - loc) / scale`` in float64, with ``x = atanh((action - mid) / half)``
+    when the policy squashes (``limits = (mid, half)`` from :func:`squash_limits`, None
+    for the squash to (-1, 1)) and ``x = action`` when it does not.
+
+    The common core of :func:`whiten_action` and of the loss's path that reads the
+    stored ``loc``/``scale`` without building the distribution.
+    """
     x = action.to(torch.float64)
-    if squash is not None:
-        low = torch.as_tensor(squash.low, device=x.device).to(torch.float64)
-        high = torch.as_tensor(squash.high, device=x.device).to(torch.float64)
-        y = (x - (high + low) / 2) / ((high - low) / 2)
+    if limits is not None:
+        x = (x - limits[0]) / limits[1]
+    if squash:
         limit = 1 - torch.finfo(action.dtype).eps
-        x = torch.atanh(y.clamp(-limit, limit))
-    z = (x - loc.to(torch.float64)) / scale.to(torch.float64)
-    return z.to(action.dtype)
+        x = torch.atanh(x.clamp(-limit, limit))
+    return (x - loc.to(torch.float64)) / scale.to(torch.float64)
 
 
 def prob_module(actor) -> ProbabilisticTensorDictModule:
@@ -129,14 +169,27 @@ def reject_composite(actor) -> None:
         raise NotImplementedError(_COMPOSITE_MSG)
 
 
-def stored_gaussian_params(actor, tensordict: TensorDictBase):
-    """``(loc, scale)`` of the old diagonal Gaussian, read from ``tensordict`` without
-    building the distribution, or None where that is not the distribution's own
-    parameterisation (any class but ``Normal``/``IndependentNormal``/``TanhNormal``, or a
-    ``TanhNormal`` with ``tanh_loc=True``, which transforms ``loc``).
+@dataclass(frozen=True)
+class StoredGaussian:
+    """Where a Gaussian actor keeps its distribution parameters in the data.
 
-    Building a ``TanhNormal`` costs about as much as the rest of a minibatch's statistics;
-    the loss reads its per-state KL from these instead.
+    ``squash`` says whether the policy is a ``TanhNormal``; ``limits`` is its
+    :func:`squash_limits` (None for the squash to (-1, 1)).
+    """
+
+    loc_key: NestedKey
+    scale_key: NestedKey
+    squash: bool
+    limits: tuple | None
+
+
+def stored_gaussian(actor) -> StoredGaussian | None:
+    """The :class:`StoredGaussian` of ``actor``, or None where the stored parameters are
+    not the distribution's own (any class but ``Normal``/``IndependentNormal``/
+    ``TanhNormal``, or a ``TanhNormal`` with ``tanh_loc=True``, which transforms ``loc``).
+
+    Read once per loss: building a ``TanhNormal`` per minibatch costs about as much as a
+    fifth of the bounds themselves.
     """
     module = prob_module(actor)
     cls = getattr(module, "distribution_class", None)
@@ -147,11 +200,27 @@ def stored_gaussian_params(actor, tensordict: TensorDictBase):
     if "loc" not in names or "scale" not in names:
         return None
     in_keys = list(module.in_keys)
-    keys = tensordict.keys(True)
-    loc_key, scale_key = in_keys[names.index("loc")], in_keys[names.index("scale")]
-    if loc_key not in keys or scale_key not in keys:
+    squash = cls is TanhNormal
+    limits = None
+    if squash:
+        limits = squash_limits(kwargs.get("low", -1.0), kwargs.get("high", 1.0))
+    return StoredGaussian(
+        in_keys[names.index("loc")], in_keys[names.index("scale")], squash, limits
+    )
+
+
+def stored_gaussian_params(actor, tensordict: TensorDictBase, spec=None):
+    """``(loc, scale)`` of the old diagonal Gaussian, read from ``tensordict`` without
+    building the distribution, or None where ``actor`` has no :func:`stored_gaussian`
+    spec or the data lacks them. ``spec``: the actor's spec, if already read.
+    """
+    spec = stored_gaussian(actor) if spec is None else spec
+    if spec is None:
         return None
-    return tensordict.get(loc_key), tensordict.get(scale_key)
+    keys = tensordict.keys(True)
+    if spec.loc_key not in keys or spec.scale_key not in keys:
+        return None
+    return tensordict.get(spec.loc_key), tensordict.get(spec.scale_key)
 
 
 def old_distribution(actor, tensordict: TensorDictBase) -> D.Distribution:
@@ -219,8 +288,15 @@ def resolve_delta(
         )
         return per_run.reshape(*runs, *([1] * (log_prob.ndim - seed_dims)))
     action_dim = dist.event_shape[-1] if len(dist.event_shape) else dist.batch_shape[-1]
+    return gaussian_auto_delta(clip_epsilon, int(action_dim), method, delta_side)
+
+
+def gaussian_auto_delta(clip_epsilon, action_dim: int, method: str, delta_side: str = "upper"):
+    """``delta="auto"`` for a Gaussian policy: the mode-matched rule of
+    :func:`~torchrl_trgppo.gaussian_delta_from_epsilon` for the divergence ``method``
+    solves (the released code's formula for ``method="reference"``)."""
     rule = "reference" if method == "reference" else "consistent"
-    delta = gaussian_delta_from_epsilon(clip_epsilon, int(action_dim), delta_side, rule)
+    delta = gaussian_delta_from_epsilon(clip_epsilon, action_dim, delta_side, rule)
     if isinstance(delta, torch.Tensor) or delta > 0:
         return delta
     return torch.zeros((), dtype=torch.float64)  # eps annealed to 0: only tensors hold 0
@@ -276,6 +352,25 @@ def trgppo_log_bounds(
     Returns:
         ``(log_low, log_high)`` of shape ``B``.
     """
+    clip_epsilon = _host_epsilon(clip_epsilon)
+    if not is_discrete(dist):
+        loc, scale, squash = gaussian_parts(dist)
+        limits = None if squash is None else squash_limits(squash.low, squash.high, loc.device)
+        z = whiten(action, loc, scale, squash is not None, limits)
+        if isinstance(delta, str):  # "auto"
+            delta = gaussian_auto_delta(clip_epsilon, z.shape[-1], method, delta_side)
+        return gaussian_sample_log_bounds(
+            z, log_prob, delta, clip_epsilon, method, validate,
+            truncate=truncate, anneal_factor=anneal_factor,
+        )  # fmt: skip
+    delta = resolve_delta(
+        delta, dist, clip_epsilon, method, log_prob, advantage, delta_side, seed_dims
+    )
+    log_low, log_high = discrete_log_bounds(log_prob, delta, validate=validate)
+    return _finish(log_low, log_high, clip_epsilon, truncate, anneal_factor)
+
+
+def _host_epsilon(clip_epsilon):
     if (
         isinstance(clip_epsilon, torch.Tensor)
         and clip_epsilon.device.type == "cpu"
@@ -283,29 +378,79 @@ def trgppo_log_bounds(
     ):
         # reading a CPU tensor synchronises nothing and saves a dozen tensor ops; on an
         # accelerator, or compiled, ClipPPOLoss's scheduled buffer stays a tensor
-        clip_epsilon = float(clip_epsilon)
-    delta = resolve_delta(
-        delta, dist, clip_epsilon, method, log_prob, advantage, delta_side, seed_dims
-    )
-    if is_discrete(dist):
-        log_low, log_high = discrete_log_bounds(log_prob, delta, validate=validate)
-    else:
-        # the Gaussian bounds never read the log-prob, but a NaN there is a broken batch
-        if validate and not bool(torch.isfinite(log_prob).all()):
-            raise ValueError("log_prob (the stored sample log-probability) holds NaN or inf.")
-        z = whiten_action(dist, action)
-        log_low, log_high = gaussian_log_bounds(z, delta, method, validate=validate)
-        if log_low.shape != log_prob.shape:
-            raise ValueError(
-                f"the Gaussian bounds have shape {tuple(log_low.shape)} but the stored "
-                f"log-prob has shape {tuple(log_prob.shape)}: the policy's log-prob must sum "
-                f"over the action dimension (use IndependentNormal/TanhNormal, or Normal "
-                f"with a summed log-prob)."
-            )
+        return float(clip_epsilon)
+    return clip_epsilon
+
+
+def _finish(log_low, log_high, clip_epsilon, truncate: bool, anneal_factor: float):
     log_low, log_high = anneal_log_bounds(log_low, log_high, anneal_factor)
     if truncate:
         return truncate_log_bounds(log_low, log_high, clip_epsilon)
     return log_low, log_high
+
+
+def gaussian_sample_log_bounds(
+    z: torch.Tensor,
+    log_prob: torch.Tensor,
+    delta,
+    clip_epsilon,
+    method: str = "exact",
+    validate: bool = True,
+    *,
+    truncate: bool = True,
+    anneal_factor: float = 1.0,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`trgppo_log_bounds` of a Gaussian policy from the whitened actions ``z``
+    (:func:`whiten`), returned in ``log_prob``'s dtype; ``delta`` is numeric here.
+
+    With ``validate`` one host synchronisation checks ``z`` and ``log_prob`` together:
+    the Gaussian bounds never read the log-prob, but a NaN there is a broken batch.
+    """
+    if validate:
+        _check_finite_batch(z, log_prob)
+    tensor_delta = isinstance(delta, torch.Tensor)
+    if (
+        truncate
+        and anneal_factor == 1.0
+        and not isinstance(clip_epsilon, torch.Tensor)
+        and not torch.compiler.is_compiling()
+    ):
+        # the common case in three ops: cast, one clamp to PPO's sides (which also
+        # keeps each side on its side of 0), split
+        log_ratio = _gaussian_log_ratio(z, delta, method, validate and tensor_delta)
+        _check_bounds_shape(log_ratio.shape[1:], log_prob.shape)
+        lo, hi = _truncation_limits(float(clip_epsilon), log_prob.dtype, str(log_prob.device))
+        log_low, log_high = log_ratio.to(log_prob.dtype).clamp(lo, hi).unbind(0)
+        return log_low, log_high
+    log_low, log_high = gaussian_log_bounds(z, delta, method, validate=validate and tensor_delta)
+    _check_bounds_shape(log_low.shape, log_prob.shape)
+    log_low, log_high = log_low.to(log_prob.dtype), log_high.to(log_prob.dtype)
+    return _finish(log_low, log_high, clip_epsilon, truncate, anneal_factor)
+
+
+def _check_bounds_shape(bounds_shape, log_prob_shape) -> None:
+    if bounds_shape != log_prob_shape:
+        raise ValueError(
+            f"the Gaussian bounds have shape {tuple(bounds_shape)} but the stored "
+            f"log-prob has shape {tuple(log_prob_shape)}: the policy's log-prob must sum "
+            f"over the action dimension (use IndependentNormal/TanhNormal, or Normal "
+            f"with a summed log-prob)."
+        )
+
+
+def _check_finite_batch(z: torch.Tensor, log_prob: torch.Tensor) -> None:
+    if z.shape[:-1] != log_prob.shape:
+        return  # reported, with both shapes, once the bounds are computed
+    # one host read for both: a float64 sum of finite whitened actions and log-probs
+    # (each below 1e39 in float32 terms) cannot overflow, a NaN or inf anywhere shows
+    total = z.to(torch.float64).sum() + log_prob.sum(dtype=torch.float64)
+    if not math.isfinite(float(total)):
+        bad_z = not bool(torch.isfinite(z).all())
+        raise ValueError(
+            "the whitened action (stored action, loc or scale) holds NaN or inf."
+            if bad_z
+            else "log_prob (the stored sample log-probability) holds NaN or inf."
+        )
 
 
 def policy_kl(old: D.Distribution, new: D.Distribution) -> torch.Tensor:
@@ -324,10 +469,12 @@ def policy_kl(old: D.Distribution, new: D.Distribution) -> torch.Tensor:
 
 
 def diag_gaussian_kl(loc0, scale0, new: D.Distribution) -> torch.Tensor:
+    """``KL(N(loc0, scale0^2) || new)`` of diagonal Gaussians, summed over the last dim."""
     loc1, scale1, _ = gaussian_parts(new)
-    var_ratio = (scale0 / scale1).pow(2)
-    kl = 0.5 * (var_ratio + ((loc1 - loc0) / scale1).pow(2) - 1 - var_ratio.log())
-    return kl.sum(-1)
+    var_ratio = (scale0 / scale1).square()
+    shift = (loc1 - loc0) / scale1
+    per_dim = torch.addcmul(var_ratio, shift, shift) - var_ratio.log()
+    return (per_dim.sum(-1) - loc0.shape[-1]) * 0.5
 
 
 def default_truncate(method: str, truncate: bool | None) -> bool:

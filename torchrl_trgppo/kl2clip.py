@@ -31,6 +31,7 @@ Public functions:
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -49,18 +50,21 @@ GAUSSIAN_METHODS = ("exact", "isotropic", "reference")
 DELTA_SIDES = ("upper", "lower")
 DELTA_RULES = ("consistent", "reference")
 
-# Newton steps. The solvers start from a second-order estimate and reach float64
-# round-off in 4 (discrete), 5 (Gaussian) and 5 (reference, delta/d <= 0.1) steps over
-# the tested range (|z| <= 10, delta <= 0.3). At 64-sample minibatches every step is
-# dispatch cost, so the Gaussian solver keeps no margin: one step fewer still agrees to
-# 2e-7 (tests/test_kl2clip.py checks it, and two fewer for the others).
+# Newton steps. The discrete solver starts from a second-order estimate and reaches
+# float64 round-off in 4 steps; two more are margin (tests/test_kl2clip.py checks it).
 _DISCRETE_NEWTON_STEPS = 6
-_GAUSSIAN_NEWTON_STEPS = 5
-# the reverse-KL family of method="reference" is flatter away from the mode at small rho
-_REFERENCE_NEWTON_STEPS = 7
+# Newton steps of the Gaussian solvers by the delta they solve for (delta / d for the
+# reductions), known on the host: (largest delta, steps). Each row brings the log bound
+# within 1e-9 (relative) of the converged one for any z, |z| up to 1e6 and d up to 100
+# (tests/test_kl2clip.py::test_gaussian_steps_table); a tensor delta gets the last row.
+# At 64-sample minibatches every step is dispatch cost: the deltas that delta="auto"
+# gives at eps = 0.2 (0.002-0.04) take three.
+_MAX_GAUSSIAN_DELTA = 10.0
+_GAUSSIAN_STEPS = ((0.05, 3), (0.3, 4), (1.0, 5), (2.0, 6), (5.0, 8), (_MAX_GAUSSIAN_DELTA, 11))
 # method="reference": along its family KL(new || old) stops increasing for rho < 0.25
 # once delta/d > 0.259 (a second root appears); 7 steps are checked up to 0.18 (4e-15)
 _REFERENCE_MAX_DELTA_PER_DIM = 0.18
+_REFERENCE_STEPS = ((0.005, 3), (0.05, 4), (0.1, 6), (_REFERENCE_MAX_DELTA_PER_DIM, 7))
 # Whitened distances beyond this are treated as this: no policy samples there and
 # z**4 must stay finite in float32.
 _MAX_ABS_Z = 1e6
@@ -101,6 +105,15 @@ def _check_delta(delta, like: torch.Tensor, validate: bool) -> torch.Tensor:
     if not (math.isfinite(delta_f) and delta_f > 0):
         raise ValueError(f"delta must be positive and finite, got {delta!r}.")
     return torch.tensor(delta_f, device=like.device, dtype=like.dtype)
+
+
+def _too_big_delta(delta, scale: int) -> str:
+    per_dim = " per action dimension (delta / d)" if scale != 1 else ""
+    return (
+        f"delta{per_dim} must be at most {_MAX_GAUSSIAN_DELTA} for the Gaussian bounds, got "
+        f"{delta!r}: a trust region that wide lets the ratio grow by e^{_MAX_GAUSSIAN_DELTA}"
+        f" and more, and the fixed Newton steps are checked only up to it."
+    )
 
 
 def _small_delta(delta: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -361,103 +374,154 @@ def gaussian_family_kl(tau: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         >>> round(gaussian_family_kl(torch.tensor(0.1), torch.tensor([1.0, 2.0])).item(), 6)
         0.03333
     """
-    kl, _ = _gaussian_kl_and_grad(tau, z * z)
-    return kl
+    kl2, _ = _gaussian_kl2_and_slope(tau.unsqueeze(-1), z * z, _constants(z.dtype, z.device))
+    return 0.5 * kl2.squeeze(-1)
 
 
-def _gaussian_kl_and_grad(tau: torch.Tensor, z2: torch.Tensor):
-    # With u_i = 1 + tau z_i^2 and r_i = 1/u_i the family's KL and its derivative reduce to
-    #   KL  = 1/2 [ d (log(1-tau) + tau/(1-tau)) + sum_i (log u_i - tau z_i^2 r_i) ]
-    #   KL' = tau/2 [ d/(1-tau)^2 + sum_i (z_i^2 r_i)^2 ]  (the sign of tau, as it must be)
-    # so each Newton step costs a handful of per-dimension tensor ops: at 64 samples it is
-    # the number of ops, not the arithmetic, that costs.
-    t = tau.unsqueeze(-1)
-    tz2 = t * z2
-    xr = z2 / (1 + tz2)
+class _Constants:
+    """0-d tensors of one dtype and device. An op with a Python number costs about 1.3 us
+    more than with a tensor (the number is wrapped on every call); at 64-sample
+    minibatches that is a third of the bounds' cost."""
+
+    def __init__(self, dtype: torch.dtype, device: torch.device):
+        def c(value):
+            return torch.tensor(value, dtype=dtype, device=device)
+
+        self.one = c(1.0)
+        self.half = c(0.5)
+        self.two = c(2.0)
+        self.four = c(4.0)
+        self.sides = torch.tensor([-1.0, 1.0], dtype=dtype, device=device)
+        self.tiny = torch.finfo(dtype).tiny
+
+
+_CONSTANTS: dict = {}
+
+
+def _constants(dtype: torch.dtype, device) -> _Constants:
+    if torch.compiler.is_compiling():  # traced once into the graph, no global state
+        return _Constants(dtype, torch.device(device))
+    key = (dtype, str(device))
+    consts = _CONSTANTS.get(key)
+    if consts is None:
+        consts = _CONSTANTS[key] = _Constants(dtype, torch.device(device))
+    return consts
+
+
+def _gaussian_kl2_and_slope(t: torch.Tensor, z2: torch.Tensor, c: _Constants):
+    """``(2 KL(tau), 2 tau KL'(tau))`` along the exact family, ``t = tau[..., None]``;
+    both results keep that trailing dimension of size 1.
+
+    With ``w_i = tau z_i^2`` and ``u_i = 1 + w_i``:
+    ``2 KL = d (log(1-tau) + tau/(1-tau)) + sum_i (log1p(w_i) - w_i/u_i)`` (each bracket
+    is ``O(tau^2)`` and written so that it keeps its digits at small tau) and
+    ``2 tau KL' = tau^2 (d/(1-tau)^2 + sum_i (z_i^2/u_i)^2)``.
+    """
+    w = t * z2
+    u = w + c.one
+    per_dim = (torch.log1p(w) - w / u).sum(-1, keepdim=True)
+    xr = z2 / u
+    q = (c.one - t).reciprocal()
     d = z2.shape[-1]
-    one_m_t = 1 - tau
-    kl = d * (torch.log1p(-tau) + tau / one_m_t) + (torch.log1p(tz2) - t * xr).sum(-1)
-    grad = d / (one_m_t * one_m_t) + (xr * xr).sum(-1)
-    return 0.5 * kl, (0.5 * tau) * grad
+    kl2 = torch.add(per_dim, torch.log1p(-t) + t * q, alpha=d)
+    slope = torch.addcmul((xr * xr).sum(-1, keepdim=True), q, q, value=d) * (t * t)
+    return kl2, slope
 
 
-def _gaussian_family_log_ratio(tau: torch.Tensor, z2: torch.Tensor) -> torch.Tensor:
+def _gaussian_family_log_ratio(tau: torch.Tensor, z2: torch.Tensor, c: _Constants):
+    # log r = sum_i -1/2 log((1-tau)(1+tau z_i^2)) + 1/2 z_i^2 tau (1+z_i^2)/(1+tau z_i^2)
     t = tau.unsqueeze(-1)
-    tz2 = t * z2
-    log_s = torch.log1p(-t) + torch.log1p(tz2)
-    return (-0.5 * log_s + 0.5 * z2 * t * (1 + z2) / (1 + tz2)).sum(-1)
+    w = t * z2
+    per_dim = (w * (z2 + c.one) / (w + c.one) - torch.log1p(w)).sum(-1)
+    return torch.add(per_dim, torch.log1p(-tau), alpha=-z2.shape[-1]) * c.half
 
 
-def _reverse_family_kl_and_grad(tau: torch.Tensor, a2: torch.Tensor):
-    """KL(new || old) along the optimal family of the released code's 1-D problem.
+def _reverse_family_kl2_and_slope(t: torch.Tensor, a2: torch.Tensor, c: _Constants):
+    """``(2 KL, 2 tau KL')`` of ``KL(new || old)`` along the released code's 1-D family,
+    ``t = tau[..., None]``, keeping that trailing dimension.
 
     Old policy N(0, 1), new N(m, v); the Lagrangian of ``max/min log r`` subject to
     ``KL(new || old) = (v + m^2 - 1 - log v) / 2 <= delta`` gives ``m = tau a`` and
     ``v = (1 - tau)(1 + tau (1 - tau) a^2)``. ``v - 1 = tau((1-tau)^2 a^2 - 1)`` is
     formed directly so that ``v - 1 - log v`` keeps its digits at small delta.
     """
-    t = tau.unsqueeze(-1)
-    one_m_t = 1 - t
-    w = 1 + t * one_m_t * a2
-    vm1 = t * (one_m_t * one_m_t * a2 - 1)
-    kl = 0.5 * (vm1 - torch.log1p(vm1) + t * t * a2)
-    dv = -w + one_m_t * (1 - 2 * t) * a2
-    grad = 0.5 * (dv * vm1 / (1 + vm1) + 2 * t * a2)
-    return kl.sum(-1), grad.sum(-1)
+    one_m_t = c.one - t
+    vm1 = t * (one_m_t * one_m_t * a2 - c.one)
+    ta2 = t * a2
+    kl2 = (vm1 - torch.log1p(vm1) + t * ta2).sum(-1, keepdim=True)
+    dv = one_m_t * (one_m_t - t) * a2 - (c.one + ta2 * one_m_t)
+    slope = (t * (dv * vm1 / (vm1 + c.one) + c.two * ta2)).sum(-1, keepdim=True)
+    return kl2, slope
 
 
-def _reverse_family_log_ratio(tau: torch.Tensor, a2: torch.Tensor) -> torch.Tensor:
+def _reverse_family_log_ratio(tau: torch.Tensor, a2: torch.Tensor, c: _Constants):
     t = tau.unsqueeze(-1)
-    one_m_t = 1 - t
-    w = 1 + t * one_m_t * a2
-    vm1 = t * (one_m_t * one_m_t * a2 - 1)
-    return (-0.5 * torch.log1p(vm1) + 0.5 * a2 * t * (1 + one_m_t * a2) / w).sum(-1)
+    one_m_t = c.one - t
+    ta2 = t * a2
+    w = ta2 * one_m_t + c.one
+    vm1 = t * (one_m_t * one_m_t * a2 - c.one)
+    return ((ta2 * (one_m_t * a2 + c.one) / w - torch.log1p(vm1)) * c.half).sum(-1)
+
+
+# Step size cap of the Newton iteration in eta (a factor e^4 in the odds |tau| / p).
+_MAX_ETA_STEP = 4.0
 
 
 def _family_roots(
-    kl_and_grad, z2: torch.Tensor, delta: torch.Tensor, pole_low: torch.Tensor, steps: int
+    kl2_and_slope, z2: torch.Tensor, delta: torch.Tensor, p_low: torch.Tensor, steps: int
 ) -> torch.Tensor:
     """``tau`` of shape ``[2, ...]``: the roots of ``KL(tau) = delta`` below and above 0.
 
-    KL is increasing in |tau| on each side and blows up at the ends of the family
-    (tau -> 1 and tau -> ``pole_low``). Newton starts from the quadratic estimate
-    ``KL ~ tau^2/4 sum(z^4 + 1)`` (the same for both families); a step that leaves the
-    current bracket ``[inner, outer]`` is replaced by bisection, so the iterate never
-    leaves the domain. Both sides run as one stacked batch to halve the kernel launches.
-    ``pole_low`` is -inf where the family has no pole below (z = 0): there the first
-    outer bound is ``1 - exp(2 delta / d + 1)``, where even the z = 0 term of the KL,
-    ``d/2 (log(1-tau) + 1/(1-tau) - 1)``, exceeds delta.
+    KL is increasing in ``|tau|`` on each side and blows up at the ends of the family
+    (``tau -> 1`` and ``tau -> -p_low``). Newton runs on ``log KL`` against
+    ``eta = logit(|tau| / p)``, ``p`` the end of the side: the domain becomes the whole
+    line, so no step can leave it, and ``log KL`` is nearly linear in ``eta`` at both
+    ends (slope 2 as ``tau -> 0``, where ``KL ~ tau^2``; slope 1 at a pole, where
+    ``KL ~ 1/(p - |tau|)``), so Newton converges from the second-order start
+    ``KL ~ tau^2/4 sum(z^4 + 1)`` in a few steps for small and large delta alike. Steps
+    are capped at ``_MAX_ETA_STEP`` (the safeguard against a flat stretch). Both sides
+    run as one stacked batch to halve the kernel launches.
     """
-    start = 2 * torch.sqrt(delta / (z2 * z2 + 1).sum(-1))
-    no_pole = -torch.expm1(2 * delta / z2.shape[-1] + 1)
-    pole_low = torch.where(torch.isinf(pole_low), no_pole, pole_low)
-    outer = torch.stack([pole_low, torch.ones_like(pole_low)])
-    inner = torch.zeros_like(outer)
-    tau = torch.stack([torch.maximum(-start, 0.5 * pole_low), torch.clamp(start, max=0.5)])
+    c = _constants(z2.dtype, z2.device)
+    # shapes [2, *batch, 1]: the trailing 1 broadcasts against the action dimension
+    p_low = p_low.unsqueeze(-1)
+    ends = torch.stack([p_low, torch.ones_like(p_low)])
+    signed_ends = ends * c.sides.view(2, *([1] * p_low.ndim))
+    if delta.ndim:
+        delta = delta.unsqueeze(-1)
+    log_tq = torch.log(delta * c.four / (z2 * z2 + c.one).sum(-1, keepdim=True)) * c.half
+    eta = log_tq - torch.log(ends)
+    inv_2delta = (delta * c.two).reciprocal()
     z2 = z2.expand(2, *z2.shape)
     for _ in range(steps):
-        kl, grad = kl_and_grad(tau, z2)
-        excess = kl - delta
-        beyond = excess > 0
-        outer = torch.where(beyond, tau, outer)
-        inner = torch.where(beyond, inner, tau)
-        newton = tau - excess / grad
-        inside = (newton - inner) * (newton - outer) <= 0
-        tau = torch.where(inside, newton, 0.5 * (inner + outer))
-    return tau
+        y = torch.sigmoid(eta)
+        kl2, slope = kl2_and_slope(signed_ends * y, z2, c)
+        # log KL - log delta, times KL: d log KL / d eta = (tau KL' / KL) (1 - y)
+        kl2 = kl2.clamp_min(c.tiny)
+        excess = torch.xlogy(kl2, kl2 * inv_2delta)
+        step = (excess / (slope * (c.one - y))).clamp(-_MAX_ETA_STEP, _MAX_ETA_STEP)
+        eta = eta - step
+    return (signed_ends * torch.sigmoid(eta)).squeeze(-1)
 
 
-def _gaussian_roots(z2: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
-    # -1/m, or -inf when every z_i = 0 (the range then only widens the variance)
-    pole_low = -1 / z2.amax(-1)
-    return _family_roots(_gaussian_kl_and_grad, z2, delta, pole_low, _GAUSSIAN_NEWTON_STEPS)
+def _gaussian_roots(z2: torch.Tensor, delta: torch.Tensor, steps: int) -> torch.Tensor:
+    # The lower end is the pole -1/max z_i^2, capped where the z-independent part of the
+    # KL alone, d/2 (log(1+s) - s/(1+s)) at tau = -s, exceeds delta by a margin: that
+    # part is below the whole KL, so the root lies inside, and a cap far beyond the root
+    # keeps log KL steep there (z = 0 has no pole at all).
+    c = _constants(z2.dtype, z2.device)
+    no_pole = torch.exp(delta * (2.0 / z2.shape[-1]) + c.one) * 8.0
+    p_low = torch.minimum(z2.amax(-1).reciprocal(), no_pole)
+    return _family_roots(_gaussian_kl2_and_slope, z2, delta, p_low, steps)
 
 
-def _reverse_roots(a2: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
-    # v = 0 at tau = (1 - sqrt(1 + 4/a^2))/2, written without cancellation; -inf at a = 0
+def _reverse_roots(a2: torch.Tensor, delta: torch.Tensor, steps: int) -> torch.Tensor:
+    # v = 0 at tau = (1 - sqrt(1 + 4/a^2))/2, written without cancellation; at a = 0 the
+    # family has no pole below: v = 1 - tau grows and KL ~ (-tau - log(1 - tau))/2.
     a2s = a2.squeeze(-1)
-    pole_low = -2 / (a2s + torch.sqrt(a2s * a2s + 4 * a2s))
-    return _family_roots(_reverse_family_kl_and_grad, a2, delta, pole_low, _REFERENCE_NEWTON_STEPS)
+    pole = 2 / (a2s + torch.sqrt(a2s * a2s + 4 * a2s))
+    p_low = torch.where(a2s > 0, pole, torch.exp(2 * delta + 1) * 8.0)
+    return _family_roots(_reverse_family_kl2_and_slope, a2, delta, p_low, steps)
 
 
 def gaussian_log_bounds(
@@ -513,6 +577,15 @@ def gaussian_log_bounds(
         >>> log_high.exp()  # two standard deviations out, the range is wider
         tensor([1.4497, 2.2945])
     """
+    log_ratio = _gaussian_log_ratio(z, delta, method, validate).to(z.dtype)
+    log_low, log_high = log_ratio.unbind(0)
+    return log_low.clamp(max=0.0), log_high.clamp(min=0.0)
+
+
+def _gaussian_log_ratio(z, delta, method: str, validate: bool) -> torch.Tensor:
+    """:func:`gaussian_log_bounds` before the clamp to the right side of 0 (rounding) and
+    the cast back: the log ratios at both roots stacked, ``[2, *batch]``, in the
+    computation's dtype. Callers that truncate clamp once, to PPO's sides."""
     _check_finite("z", z, validate)
     if z.ndim < 1 or z.shape[-1] < 1:
         raise ValueError(
@@ -520,8 +593,7 @@ def gaussian_log_bounds(
         )
     if method not in GAUSSIAN_METHODS:
         raise ValueError(f"method must be one of {GAUSSIAN_METHODS}, got {method!r}.")
-    out_dtype = z.dtype
-    dtype = _compute_dtype(out_dtype, z.device)
+    dtype = _compute_dtype(z.dtype, z.device)
     zc = z.to(dtype).clamp(-_MAX_ABS_Z, _MAX_ABS_Z)
     delta_t = _check_delta(delta, zc, validate)
     d = zc.shape[-1]
@@ -551,22 +623,32 @@ def gaussian_log_bounds(
         batch_shape = torch.broadcast_shapes(z2.shape[:-1], delta_t.shape)
         z2 = z2.expand(*batch_shape, z2.shape[-1])
     factor = None
+    table = _REFERENCE_STEPS if method == "reference" else _GAUSSIAN_STEPS
     if isinstance(delta, torch.Tensor):
+        if validate and bool((delta_t > _MAX_GAUSSIAN_DELTA).any()):
+            raise ValueError(_too_big_delta(delta, scale))
         delta_t, factor = _small_delta(delta_t.expand(batch_shape))
-    elif float(delta) / scale < _MIN_DELTA:  # a number: decided here, no tensor ops
-        delta_t, factor = _small_delta(delta_t.expand(batch_shape))
+        steps = table[-1][1]
+    else:  # a number: decided here, no tensor ops
+        solved = float(delta) / scale
+        if solved > _MAX_GAUSSIAN_DELTA:
+            raise ValueError(_too_big_delta(delta, scale))
+        if solved < _MIN_DELTA:
+            delta_t, factor = _small_delta(delta_t.expand(batch_shape))
+        steps = next(n for top, n in table if solved <= top)
+    c = _constants(dtype, zc.device)
+    z2_sides = z2.expand(2, *z2.shape)
     if method == "reference":
-        tau = _reverse_roots(z2, delta_t)
-        log_ratio = _reverse_family_log_ratio(tau, z2.expand(2, *z2.shape))
+        tau = _reverse_roots(z2, delta_t, steps)
+        log_ratio = _reverse_family_log_ratio(tau, z2_sides, c)
     else:
-        tau = _gaussian_roots(z2, delta_t)
-        log_ratio = _gaussian_family_log_ratio(tau, z2.expand(2, *z2.shape))
+        tau = _gaussian_roots(z2, delta_t, steps)
+        log_ratio = _gaussian_family_log_ratio(tau, z2_sides, c)
     if scale != 1:
-        log_ratio = scale * log_ratio
+        log_ratio = log_ratio * scale
     if factor is not None:
         log_ratio = factor * log_ratio
-    log_low, log_high = log_ratio[0].clamp(max=0.0), log_ratio[1].clamp(min=0.0)
-    return log_low.to(out_dtype), log_high.to(out_dtype)
+    return log_ratio
 
 
 def gaussian_delta_from_epsilon(
@@ -691,8 +773,31 @@ def truncate_log_bounds(
             f"log_low and log_high must have one shape, got {tuple(log_low.shape)} and "
             f"{tuple(log_high.shape)}."
         )
+    if not isinstance(clip_epsilon, torch.Tensor) and not torch.compiler.is_compiling():
+        # a number: clamp to the sides as the tensor path computes them, two ops
+        lower, upper = _log_sides(float(clip_epsilon), log_low.dtype)
+        return log_low.clamp(max=lower), log_high.clamp(min=upper)
     eps = torch.as_tensor(clip_epsilon, dtype=log_low.dtype, device=log_low.device)
     return (
         torch.minimum(log_low, torch.log1p(-eps)),
         torch.maximum(log_high, torch.log1p(eps)),
     )
+
+
+@functools.lru_cache(maxsize=64)
+def _truncation_limits(clip_epsilon: float, dtype: torch.dtype, device: str):
+    """``(min, max)`` of shape ``[2, 1]`` that truncate stacked ``[log_low, log_high]``
+    in one clamp: the low side to at most ``log(1-eps)``, the high one to at least
+    ``log(1+eps)``, as :func:`truncate_log_bounds` rounds them."""
+    lower, upper = _log_sides(clip_epsilon, dtype)
+    inf = math.inf
+    lo = torch.tensor([[-inf], [upper]], dtype=dtype, device=device)
+    hi = torch.tensor([[lower], [inf]], dtype=dtype, device=device)
+    return lo, hi
+
+
+@functools.lru_cache(maxsize=64)
+def _log_sides(clip_epsilon: float, dtype: torch.dtype) -> tuple[float, float]:
+    """``(log(1-eps), log(1+eps))`` rounded as ``dtype`` rounds them: exact as numbers."""
+    eps = torch.tensor(clip_epsilon, dtype=dtype)
+    return float(torch.log1p(-eps)), float(torch.log1p(eps))

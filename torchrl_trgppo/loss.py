@@ -15,15 +15,19 @@ from torchrl_trgppo.bounds import (
     check_trgppo_settings,
     default_truncate,
     diag_gaussian_kl,
+    gaussian_auto_delta,
+    gaussian_sample_log_bounds,
     is_discrete,
     old_distribution,
     policy_kl,
     prob_module,
     reject_composite,
+    stored_gaussian,
     stored_gaussian_params,
     trgppo_log_bounds,
+    whiten,
 )
-from torchrl_trgppo.kl2clip import truncate_log_bounds
+from torchrl_trgppo.kl2clip import _log_sides, truncate_log_bounds
 
 __all__ = ["TRGClipPPOLoss"]
 
@@ -95,7 +99,9 @@ class TRGClipPPOLoss(ClipPPOLoss):
             factor (ratio space); see :class:`~torchrl_trgppo.KLToClip`. Defaults to 1.
         validate (bool): check the bound inputs for NaN/infinite values. Defaults to True.
         log_statistics (bool): add the clipping-range and KL statistics to the output.
-            Defaults to True; a trainer that computes them once per batch turns it off.
+            Defaults to False: at 64-sample minibatches they cost about a tenth of the
+            loss (benchmarks/bench_loss_overhead.py); a trainer that wants them per
+            batch computes them once after the update.
         seed_dims (int): leading batch dimensions that index independent runs (an actor
             with a leading seed dimension): bounds the loss computes itself apply the
             per-batch discrete rule per run, as :class:`~torchrl_trgppo.KLToClip` does.
@@ -153,7 +159,7 @@ class TRGClipPPOLoss(ClipPPOLoss):
         truncate: bool | None = None,
         anneal_factor: float = 1.0,
         validate: bool = True,
-        log_statistics: bool = True,
+        log_statistics: bool = False,
         seed_dims: int = 0,
         **kwargs,
     ):
@@ -178,6 +184,9 @@ class TRGClipPPOLoss(ClipPPOLoss):
         self.anneal_factor = float(anneal_factor)
         self.validate = validate
         self.seed_dims = check_seed_dims(seed_dims)
+        # where the old Gaussian's loc/scale sit in the data (None: rebuild the
+        # distribution), read once: per minibatch it is Python cost
+        self._gaussian = stored_gaussian(actor_network)
 
     @property
     def _clip_bounds(self):
@@ -218,51 +227,63 @@ class TRGClipPPOLoss(ClipPPOLoss):
             self._trg["dist"] = (out[1], out[0].detach().clone())
         return out
 
-    def _bounds(self, tensordict: TensorDictBase, old_dist, keys):
+    def _bounds(self, tensordict: TensorDictBase, old_dist, old_params, keys):
         low_key, high_key = self.tensor_keys.log_low, self.tensor_keys.log_high
         if low_key in keys and high_key in keys:
             log_low, log_high = tensordict.get(low_key), tensordict.get(high_key)
-        elif low_key in keys or high_key in keys:
+            return self._stored_bounds(tensordict, log_low, log_high)
+        if low_key in keys or high_key in keys:
             raise KeyError(
                 f"the tensordict holds only one of the TRGPPO bounds {low_key!r} and "
                 f"{high_key!r}; KLToClip writes both (or remove both to have the loss "
                 f"compute them)."
             )
-        else:
-            if old_dist is None:
-                old_distribution(self.actor_network, tensordict)  # raises the KeyError
-            for name in ("action", "sample_log_prob"):
-                key = getattr(self.tensor_keys, name)
-                if key not in keys:
-                    raise KeyError(
-                        f"TRGClipPPOLoss needs {name} at {key!r} to compute the clipping "
-                        f"bounds; set it with loss.set_keys({name}=...)."
-                    )
-            advantage = None
-            if self.delta == "auto" and is_discrete(old_dist):
-                advantage = tensordict.get(self.tensor_keys.advantage, None)
-                if advantage is None:
-                    self.value_estimator(
-                        tensordict,
-                        params=self._cached_critic_network_params_detached,
-                        target_params=self.target_critic_network_params,
-                    )
-                    advantage = tensordict.get(self.tensor_keys.advantage)
-            # truncated (or not) by trgppo_log_bounds itself
-            return trgppo_log_bounds(
-                old_dist,
-                tensordict.get(self.tensor_keys.action),
-                tensordict.get(self.tensor_keys.sample_log_prob),
-                self.delta,
-                self.clip_epsilon,
-                self.method,
-                advantage=advantage,
-                validate=self.validate,
-                delta_side=self.delta_side,
-                truncate=self.truncate,
-                anneal_factor=self.anneal_factor,
-                seed_dims=self.seed_dims,
-            )
+        if old_dist is None and old_params is None:
+            old_distribution(self.actor_network, tensordict)  # raises the KeyError
+        for name in ("action", "sample_log_prob"):
+            key = getattr(self.tensor_keys, name)
+            if key not in keys:
+                raise KeyError(
+                    f"TRGClipPPOLoss needs {name} at {key!r} to compute the clipping "
+                    f"bounds; set it with loss.set_keys({name}=...)."
+                )
+        action = tensordict.get(self.tensor_keys.action)
+        log_prob = tensordict.get(self.tensor_keys.sample_log_prob)
+        if old_params is not None:
+            # the stored loc/scale, whitened directly: no distribution is built
+            spec = self._gaussian
+            limits = spec.limits
+            if limits is not None and isinstance(limits[0], torch.Tensor):
+                limits = tuple(t.to(action.device) for t in limits)
+            z = whiten(action, *old_params, spec.squash, limits)
+            eps = self._host_epsilon()
+            delta = self.delta
+            if isinstance(delta, str):  # "auto"
+                delta = gaussian_auto_delta(eps, z.shape[-1], self.method, self.delta_side)
+            return gaussian_sample_log_bounds(
+                z, log_prob, delta, eps, self.method, self.validate,
+                truncate=self.truncate, anneal_factor=self.anneal_factor,
+            )  # fmt: skip
+        advantage = None
+        if self.delta == "auto" and is_discrete(old_dist):
+            advantage = tensordict.get(self.tensor_keys.advantage, None)
+            if advantage is None:
+                self.value_estimator(
+                    tensordict,
+                    params=self._cached_critic_network_params_detached,
+                    target_params=self.target_critic_network_params,
+                )
+                advantage = tensordict.get(self.tensor_keys.advantage)
+        # truncated (or not) by trgppo_log_bounds itself
+        return trgppo_log_bounds(
+            old_dist, action, log_prob, self.delta, self.clip_epsilon, self.method,
+            advantage=advantage, validate=self.validate, delta_side=self.delta_side,
+            truncate=self.truncate, anneal_factor=self.anneal_factor,
+            seed_dims=self.seed_dims,
+        )  # fmt: skip
+
+    def _stored_bounds(self, tensordict, log_low, log_high):
+        low_key, high_key = self.tensor_keys.log_low, self.tensor_keys.log_high
         batch_shape = tensordict.get(self.tensor_keys.sample_log_prob).shape
         if log_low.shape != batch_shape or log_high.shape != batch_shape:
             raise ValueError(
@@ -270,7 +291,7 @@ class TRGClipPPOLoss(ClipPPOLoss):
                 f"{tuple(log_low.shape)}/{tuple(log_high.shape)}, but the log-prob has shape "
                 f"{tuple(batch_shape)}; they must match (one bound per sample)."
             )
-        if self.validate and bool(torch.isnan(log_low).any() | torch.isnan(log_high).any()):
+        if self.validate and not bool(torch.isfinite(log_low + log_high).all()):
             raise ValueError(
                 f"the TRGPPO bounds at {low_key!r}/{high_key!r} hold NaN: whatever wrote "
                 f"them (KLToClip with validate=False?) was given a broken batch."
@@ -278,26 +299,36 @@ class TRGClipPPOLoss(ClipPPOLoss):
         if not self.truncate:
             return log_low.detach(), log_high.detach()
         # idempotent for bounds KLToClip truncated with the same epsilon
-        return truncate_log_bounds(log_low.detach(), log_high.detach(), self.clip_epsilon)
+        return truncate_log_bounds(log_low.detach(), log_high.detach(), self._host_epsilon())
+
+    def _host_epsilon(self):
+        eps = self.clip_epsilon
+        if isinstance(eps, torch.Tensor) and eps.device.type == "cpu":
+            if not torch.compiler.is_compiling():
+                return float(eps)  # a CPU read synchronises nothing; saves tensor ops
+        return eps
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         keys = tensordict.keys(True)
         has_bounds = self.tensor_keys.log_low in keys and self.tensor_keys.log_high in keys
         old_dist, old_params = None, None
-        if not has_bounds:
-            # computing the bounds may run the value estimator: keep the input untouched
-            tensordict = tensordict.clone(False)
-        elif self.log_statistics:
-            old_params = stored_gaussian_params(self.actor_network, tensordict)
-        if (self.log_statistics and old_params is None) or not has_bounds:
+        if self._gaussian is not None and (self.log_statistics or not has_bounds):
+            old_params = stored_gaussian_params(self.actor_network, tensordict, self._gaussian)
+        if old_params is None and (self.log_statistics or not has_bounds):
+            if not has_bounds:
+                # computing the bounds may run the value estimator: keep the input untouched
+                tensordict = tensordict.clone(False)
             try:
                 old_dist = old_distribution(self.actor_network, tensordict)
             except KeyError:
                 pass
-        log_low, log_high = self._bounds(tensordict, old_dist, keys)
-        # fresh tensors, not views: torch.compile rejects outputs aliasing inputs here
-        self._trg["bounds"] = (log_low.unsqueeze(-1).clone(), log_high.unsqueeze(-1).clone())
+        log_low, log_high = self._bounds(tensordict, old_dist, old_params, keys)
+        low, high = log_low.unsqueeze(-1), log_high.unsqueeze(-1)
+        if torch.compiler.is_compiling():
+            # fresh tensors, not views: torch.compile rejects outputs aliasing inputs here
+            low, high = low.clone(), high.clone()
+        self._trg["bounds"] = (low, high)
         try:
             td_out = super().forward(tensordict)
             new_dist, log_weight = self._trg["dist"] or (None, None)
@@ -307,7 +338,6 @@ class TRGClipPPOLoss(ClipPPOLoss):
         if not self.log_statistics:
             return td_out
         with torch.no_grad():
-            eps = self.clip_epsilon
             if new_dist is not None and old_params is not None:
                 kl = diag_gaussian_kl(*old_params, new_dist)
             elif new_dist is not None and old_dist is not None:
@@ -315,19 +345,28 @@ class TRGClipPPOLoss(ClipPPOLoss):
             else:
                 # unbiased per-sample estimate from samples of pi_old: r - 1 - log r
                 kl = torch.expm1(log_weight) - log_weight
-            # one stacked tensor per reduction: at 64 samples each op is dispatch cost
-            stacked = torch.stack([log_high, -log_low, kl.to(log_high.dtype)])
-            means, maxes = stacked.mean(-1), stacked.amax(-1)
-            wider = (log_high > torch.log1p(eps)) | (log_low < torch.log1p(-eps))
-            td_out.update(
-                {
-                    "clip_upper_mean": log_high.exp().mean(),
-                    "clip_upper_max": maxes[0].exp(),
-                    "clip_lower_mean": log_low.exp().mean(),
-                    "clip_lower_min": (-maxes[1]).exp(),
-                    "clip_wider_fraction": wider.to(log_high.dtype).mean(),
-                    "kl_mean": means[2],
-                    "kl_max": maxes[2],
-                }
-            )
+            td_out.update(_statistics(log_low, log_high, kl, self._host_epsilon()))
         return td_out
+
+
+def _statistics(log_low, log_high, kl, clip_epsilon) -> dict:
+    # stacked: at 64 samples each reduction is dispatch cost, not arithmetic
+    dtype = log_high.dtype
+    ratio_means = torch.stack([log_high, log_low]).exp().mean(-1)
+    maxes = torch.stack([log_high, log_low.neg(), kl.to(dtype)]).amax(-1)
+    extremes = maxes[:2].exp()
+    if isinstance(clip_epsilon, torch.Tensor):
+        eps = clip_epsilon.to(dtype)
+        wider = (log_high > torch.log1p(eps)) | (log_low < torch.log1p(-eps))
+    else:
+        lower, upper = _log_sides(float(clip_epsilon), dtype)  # as the truncation rounds
+        wider = (log_high > upper) | (log_low < lower)
+    return {
+        "clip_upper_mean": ratio_means[0],
+        "clip_upper_max": extremes[0],
+        "clip_lower_mean": ratio_means[1],
+        "clip_lower_min": extremes[1].reciprocal(),
+        "clip_wider_fraction": wider.to(dtype).mean(),
+        "kl_mean": kl.mean().to(dtype),
+        "kl_max": maxes[2],
+    }
