@@ -528,6 +528,9 @@ def report(runs_dir, out_dir, copy_metrics: bool = False, command: str | None = 
     stats = rliable_statistics(runs, _env_ids())
     write_statistics(stats, out / "statistics.json")
     plot_statistics(stats, out)
+    commands = out / "COMMANDS.sh"  # the commands that made the runs, kept beside them
+    if command is None and commands.exists():
+        command = commands.read_text().strip()
     write_readme(runs, out, table + "\n" + statistics_table(stats), command)
     return runs
 
@@ -594,8 +597,8 @@ def main(argv=None):
     )
     parser.add_argument(
         "--command",
-        help="the commands that made the runs, written into README.md (default: the "
-        "MuJoCo sweep's)",
+        help="the commands that made the runs, written into README.md (default: "
+        "OUT_DIR/COMMANDS.sh if it exists, else the MuJoCo sweep's)",
     )
     args = parser.parse_args(argv)
     runs = report(args.runs_dir, args.out_dir, args.copy_metrics, args.command)
