@@ -678,3 +678,21 @@ def test_the_private_torchrl_hooks_the_loss_overrides_still_exist():
     assert "self._log_weight(" in inspect.getsource(ClipPPOLoss.forward)
     assert callable(PPOLoss._log_weight)
     assert "_cached_critic_network_params_detached" in dir(PPOLoss)
+
+
+@pytest.mark.parametrize("dist_class", [TanhNormal, IndependentNormal])
+def test_bounds_of_a_batch_with_several_dimensions_are_per_sample(dist_class):
+    """[envs, time] batches (a collector's) get the bounds of their flattened samples,
+    from KLToClip and from the loss's own path, each in the shape of the log-prob."""
+    actor = gaussian_actor(dist_class)
+    flat = KLToClip(actor, delta="auto")(batch(actor))
+    shaped = batch(actor).reshape(4, B // 4)
+    KLToClip(actor, delta="auto")(shaped)
+    loss = TRGClipPPOLoss(actor, critic(), delta="auto", clip_epsilon=0.2)
+    assert torch.isfinite(loss(shaped.clone())["loss_objective"])  # resolves the keys too
+    bare = shaped.exclude("clip_log_low", "clip_log_high")
+    own = loss._bounds(bare, None, (bare["loc"], bare["scale"]), bare.keys(True))
+    for key, from_loss in zip(("clip_log_low", "clip_log_high"), own):
+        assert shaped[key].shape == shaped["action_log_prob"].shape == (4, B // 4)
+        torch.testing.assert_close(shaped[key].reshape(-1), flat[key])
+        torch.testing.assert_close(from_loss, shaped[key])

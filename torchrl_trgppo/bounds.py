@@ -420,7 +420,9 @@ def gaussian_sample_log_bounds(
         log_ratio = _gaussian_log_ratio(z, delta, method, validate and tensor_delta)
         _check_bounds_shape(log_ratio.shape[1:], log_prob.shape)
         lo, hi = _truncation_limits(float(clip_epsilon), log_prob.dtype, str(log_prob.device))
-        log_low, log_high = log_ratio.to(log_prob.dtype).clamp(lo, hi).unbind(0)
+        sides = (2, *([1] * log_prob.ndim))  # the stacked side dimension first
+        log_ratio = log_ratio.to(log_prob.dtype).clamp(lo.view(sides), hi.view(sides))
+        log_low, log_high = log_ratio.unbind(0)
         return log_low, log_high
     log_low, log_high = gaussian_log_bounds(z, delta, method, validate=validate and tensor_delta)
     _check_bounds_shape(log_low.shape, log_prob.shape)

@@ -504,15 +504,33 @@ def _family_roots(
     return (signed_ends * torch.sigmoid(eta)).squeeze(-1)
 
 
-def _gaussian_roots(z2: torch.Tensor, delta: torch.Tensor, steps: int) -> torch.Tensor:
+def _gaussian_roots(
+    z2: torch.Tensor, delta: torch.Tensor, steps: int, host_delta: float | None = None
+) -> torch.Tensor:
     # The lower end is the pole -1/max z_i^2, capped where the z-independent part of the
     # KL alone, d/2 (log(1+s) - s/(1+s)) at tau = -s, exceeds delta by a margin: that
     # part is below the whole KL, so the root lies inside, and a cap far beyond the root
-    # keeps log KL steep there (z = 0 has no pole at all).
-    c = _constants(z2.dtype, z2.device)
-    no_pole = torch.exp(delta * (2.0 / z2.shape[-1]) + c.one) * 8.0
-    p_low = torch.minimum(z2.amax(-1).reciprocal(), no_pole)
+    # keeps log KL steep there (z = 0 has no pole at all). host_delta: delta as a
+    # number, when known, so the cap costs no tensor op.
+    d = z2.shape[-1]
+    if host_delta is not None:
+        no_pole = math.exp(2.0 * host_delta / d + 1.0) * 8.0
+        p_low = z2.amax(-1).reciprocal().clamp(max=no_pole)
+    else:
+        c = _constants(z2.dtype, z2.device)
+        no_pole = torch.exp(delta * (2.0 / d) + c.one) * 8.0
+        p_low = torch.minimum(z2.amax(-1).reciprocal(), no_pole)
     return _family_roots(_gaussian_kl2_and_slope, z2, delta, p_low, steps)
+
+
+def _gaussian_root_log_ratio(tau: torch.Tensor, z2: torch.Tensor, delta, c: _Constants):
+    """``log r`` at a root of ``KL(tau) = delta``, from the identity
+    ``log r(tau) = -KL(tau) + tau/2 (d/(1-tau) + sum_i z_i^4/(1+tau z_i^2))`` (the two
+    share their ``log`` terms), so at the root it needs no logarithm: fewer ops than
+    :func:`_gaussian_family_log_ratio`, to which it is equal there."""
+    u = torch.addcmul(c.one, tau.unsqueeze(-1), z2)
+    inner = torch.add((z2 * z2 / u).sum(-1), (c.one - tau).reciprocal(), alpha=z2.shape[-1])
+    return (tau * inner).mul_(0.5).sub_(delta)
 
 
 def _reverse_roots(a2: torch.Tensor, delta: torch.Tensor, steps: int) -> torch.Tensor:
@@ -642,8 +660,9 @@ def _gaussian_log_ratio(z, delta, method: str, validate: bool) -> torch.Tensor:
         tau = _reverse_roots(z2, delta_t, steps)
         log_ratio = _reverse_family_log_ratio(tau, z2_sides, c)
     else:
-        tau = _gaussian_roots(z2, delta_t, steps)
-        log_ratio = _gaussian_family_log_ratio(tau, z2_sides, c)
+        host = None if isinstance(delta, torch.Tensor) or factor is not None else solved
+        tau = _gaussian_roots(z2, delta_t, steps, host)
+        log_ratio = _gaussian_root_log_ratio(tau, z2_sides, delta_t, c)
     if scale != 1:
         log_ratio = log_ratio * scale
     if factor is not None:
@@ -786,13 +805,12 @@ def truncate_log_bounds(
 
 @functools.lru_cache(maxsize=64)
 def _truncation_limits(clip_epsilon: float, dtype: torch.dtype, device: str):
-    """``(min, max)`` of shape ``[2, 1]`` that truncate stacked ``[log_low, log_high]``
-    in one clamp: the low side to at most ``log(1-eps)``, the high one to at least
-    ``log(1+eps)``, as :func:`truncate_log_bounds` rounds them."""
+    """``(min, max)`` of shape ``[2]`` that truncate stacked ``[log_low, log_high]`` (viewed
+    as ``[2, 1, ...]``) in one clamp: the low side to at most ``log(1-eps)``, the high one
+    to at least ``log(1+eps)``, as :func:`truncate_log_bounds` rounds them."""
     lower, upper = _log_sides(clip_epsilon, dtype)
-    inf = math.inf
-    lo = torch.tensor([[-inf], [upper]], dtype=dtype, device=device)
-    hi = torch.tensor([[lower], [inf]], dtype=dtype, device=device)
+    lo = torch.tensor([-math.inf, upper], dtype=dtype, device=device)
+    hi = torch.tensor([lower, math.inf], dtype=dtype, device=device)
     return lo, hi
 
 
