@@ -120,7 +120,7 @@ class TRGClipPPOLoss(ClipPPOLoss):
         >>> actor = ProbabilisticActor(net, ["loc", "scale"], distribution_class=TanhNormal,
         ...                            return_log_prob=True)
         >>> critic = ValueOperator(torch.nn.Linear(3, 1), in_keys=["observation"])
-        >>> loss = TRGClipPPOLoss(actor, critic, delta=0.05)
+        >>> loss = TRGClipPPOLoss(actor, critic, delta=0.05, log_statistics=True)
         >>> with torch.no_grad():
         ...     td = actor(TensorDict(observation=torch.randn(8, 3), batch_size=[8]))
         >>> td["advantage"] = torch.randn(8, 1)
