@@ -42,6 +42,8 @@ __all__ = [
     "check_trgppo_settings",
     "default_truncate",
     "diag_gaussian_kl",
+    "gaussian_auto_delta",
+    "gaussian_auto_delta_max",
     "gaussian_parts",
     "gaussian_sample_log_bounds",
     "is_discrete",
@@ -295,11 +297,27 @@ def gaussian_auto_delta(clip_epsilon, action_dim: int, method: str, delta_side: 
     """``delta="auto"`` for a Gaussian policy: the mode-matched rule of
     :func:`~torchrl_trgppo.gaussian_delta_from_epsilon` for the divergence ``method``
     solves (the released code's formula for ``method="reference"``)."""
-    rule = "reference" if method == "reference" else "consistent"
-    delta = gaussian_delta_from_epsilon(clip_epsilon, action_dim, delta_side, rule)
+    delta = gaussian_delta_from_epsilon(clip_epsilon, action_dim, delta_side, _auto_rule(method))
     if isinstance(delta, torch.Tensor) or delta > 0:
         return delta
     return torch.zeros((), dtype=torch.float64)  # eps annealed to 0: only tensors hold 0
+
+
+def _auto_rule(method: str) -> str:
+    return "reference" if method == "reference" else "consistent"
+
+
+def gaussian_auto_delta_max(action_dim: int, method: str, delta_side: str = "upper"):
+    """The largest delta the Gaussian epsilon rule gives for any ``eps < 1``, or None.
+
+    On the upper side the rule is increasing in eps and finite at ``eps = 1`` (0.807
+    for d = 1, 0.087 for d = 6): a bound known without reading a tensor eps, which picks
+    the Newton steps when eps is a tensor (an accelerator's, or a compiled graph's). The
+    lower side's rule grows without bound as eps -> 1: None.
+    """
+    if delta_side != "upper":
+        return None
+    return gaussian_delta_from_epsilon(1.0 - 1e-12, action_dim, delta_side, _auto_rule(method))
 
 
 def anneal_log_bounds(
@@ -357,11 +375,13 @@ def trgppo_log_bounds(
         loc, scale, squash = gaussian_parts(dist)
         limits = None if squash is None else squash_limits(squash.low, squash.high, loc.device)
         z = whiten(action, loc, scale, squash is not None, limits)
+        delta_max = None
         if isinstance(delta, str):  # "auto"
             delta = gaussian_auto_delta(clip_epsilon, z.shape[-1], method, delta_side)
+            delta_max = gaussian_auto_delta_max(z.shape[-1], method, delta_side)
         return gaussian_sample_log_bounds(
             z, log_prob, delta, clip_epsilon, method, validate,
-            truncate=truncate, anneal_factor=anneal_factor,
+            truncate=truncate, anneal_factor=anneal_factor, delta_max=delta_max,
         )  # fmt: skip
     delta = resolve_delta(
         delta, dist, clip_epsilon, method, log_prob, advantage, delta_side, seed_dims
@@ -399,9 +419,11 @@ def gaussian_sample_log_bounds(
     *,
     truncate: bool = True,
     anneal_factor: float = 1.0,
+    delta_max: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`trgppo_log_bounds` of a Gaussian policy from the whitened actions ``z``
-    (:func:`whiten`), returned in ``log_prob``'s dtype; ``delta`` is numeric here.
+    (:func:`whiten`), returned in ``log_prob``'s dtype; ``delta`` is numeric here
+    (``delta_max``: see :func:`~torchrl_trgppo.gaussian_log_bounds`).
 
     With ``validate`` one host synchronisation checks ``z`` and ``log_prob`` together:
     the Gaussian bounds never read the log-prob, but a NaN there is a broken batch.
@@ -417,14 +439,16 @@ def gaussian_sample_log_bounds(
     ):
         # the common case in three ops: cast, one clamp to PPO's sides (which also
         # keeps each side on its side of 0), split
-        log_ratio = _gaussian_log_ratio(z, delta, method, validate and tensor_delta)
+        log_ratio = _gaussian_log_ratio(z, delta, method, validate and tensor_delta, delta_max)
         _check_bounds_shape(log_ratio.shape[1:], log_prob.shape)
         lo, hi = _truncation_limits(float(clip_epsilon), log_prob.dtype, str(log_prob.device))
         sides = (2, *([1] * log_prob.ndim))  # the stacked side dimension first
         log_ratio = log_ratio.to(log_prob.dtype).clamp(lo.view(sides), hi.view(sides))
         log_low, log_high = log_ratio.unbind(0)
         return log_low, log_high
-    log_low, log_high = gaussian_log_bounds(z, delta, method, validate=validate and tensor_delta)
+    log_low, log_high = gaussian_log_bounds(
+        z, delta, method, validate=validate and tensor_delta, delta_max=delta_max
+    )
     _check_bounds_shape(log_low.shape, log_prob.shape)
     log_low, log_high = log_low.to(log_prob.dtype), log_high.to(log_prob.dtype)
     return _finish(log_low, log_high, clip_epsilon, truncate, anneal_factor)

@@ -548,6 +548,7 @@ def gaussian_log_bounds(
     method: str = "exact",
     *,
     validate: bool = True,
+    delta_max: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Log clipping range of TRGPPO for a diagonal Gaussian policy, before truncation (Eq. 3).
 
@@ -579,6 +580,10 @@ def gaussian_log_bounds(
             small ``rho`` beyond 0.26). The released code does not truncate these bounds
             to PPO's range: callers that reproduce it skip :func:`truncate_log_bounds`.
         validate: check the inputs (one host synchronisation).
+        delta_max: for a tensor ``delta``, an upper bound on it known without reading it
+            (e.g. the epsilon rule's value at ``eps -> 1``): it picks the number of Newton
+            steps, which a tensor otherwise gets for the largest delta accepted. Not
+            checked: a ``delta`` above it is solved less accurately.
 
     Returns:
         ``(log_low, log_high)`` of shape ``z.shape[:-1]`` (broadcast with ``delta``), in
@@ -595,12 +600,14 @@ def gaussian_log_bounds(
         >>> log_high.exp()  # two standard deviations out, the range is wider
         tensor([1.4497, 2.2945])
     """
-    log_ratio = _gaussian_log_ratio(z, delta, method, validate).to(z.dtype)
+    log_ratio = _gaussian_log_ratio(z, delta, method, validate, delta_max).to(z.dtype)
     log_low, log_high = log_ratio.unbind(0)
     return log_low.clamp(max=0.0), log_high.clamp(min=0.0)
 
 
-def _gaussian_log_ratio(z, delta, method: str, validate: bool) -> torch.Tensor:
+def _gaussian_log_ratio(
+    z, delta, method: str, validate: bool, delta_max: float | None = None
+) -> torch.Tensor:
     """:func:`gaussian_log_bounds` before the clamp to the right side of 0 (rounding) and
     the cast back: the log ratios at both roots stacked, ``[2, *batch]``, in the
     computation's dtype. Callers that truncate clamp once, to PPO's sides."""
@@ -647,6 +654,9 @@ def _gaussian_log_ratio(z, delta, method: str, validate: bool) -> torch.Tensor:
             raise ValueError(_too_big_delta(delta, scale))
         delta_t, factor = _small_delta(delta_t.expand(batch_shape))
         steps = table[-1][1]
+        if delta_max is not None:  # a bound known on the host picks fewer steps
+            top = float(delta_max) / scale
+            steps = next((n for t, n in table if top <= t), steps)
     else:  # a number: decided here, no tensor ops
         solved = float(delta) / scale
         if solved > _MAX_GAUSSIAN_DELTA:

@@ -16,6 +16,7 @@ from torchrl_trgppo.bounds import (
     default_truncate,
     diag_gaussian_kl,
     gaussian_auto_delta,
+    gaussian_auto_delta_max,
     gaussian_sample_log_bounds,
     is_discrete,
     old_distribution,
@@ -257,12 +258,15 @@ class TRGClipPPOLoss(ClipPPOLoss):
                 limits = tuple(t.to(action.device) for t in limits)
             z = whiten(action, *old_params, spec.squash, limits)
             eps = self._host_epsilon()
-            delta = self.delta
+            delta, delta_max = self.delta, None
             if isinstance(delta, str):  # "auto"
-                delta = gaussian_auto_delta(eps, z.shape[-1], self.method, self.delta_side)
+                d = z.shape[-1]
+                delta = gaussian_auto_delta(eps, d, self.method, self.delta_side)
+                delta_max = gaussian_auto_delta_max(d, self.method, self.delta_side)
             return gaussian_sample_log_bounds(
                 z, log_prob, delta, eps, self.method, self.validate,
                 truncate=self.truncate, anneal_factor=self.anneal_factor,
+                delta_max=delta_max,
             )  # fmt: skip
         advantage = None
         if self.delta == "auto" and is_discrete(old_dist):
@@ -313,7 +317,10 @@ class TRGClipPPOLoss(ClipPPOLoss):
         keys = tensordict.keys(True)
         has_bounds = self.tensor_keys.log_low in keys and self.tensor_keys.log_high in keys
         old_dist, old_params = None, None
-        if self._gaussian is not None and (self.log_statistics or not has_bounds):
+        # eager only: compiled, reading the distribution's parameters traces to a faster
+        # graph (measured, benchmarks/bench_loss_overhead.py)
+        fast = self._gaussian is not None and not torch.compiler.is_compiling()
+        if fast and (self.log_statistics or not has_bounds):
             old_params = stored_gaussian_params(self.actor_network, tensordict, self._gaussian)
         if old_params is None and (self.log_statistics or not has_bounds):
             if not has_bounds:
