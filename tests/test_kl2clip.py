@@ -629,3 +629,23 @@ def test_the_newton_steps_never_leave_the_family_domain(method):
         low, high = gaussian_log_bounds(z, delta, method)
         assert torch.isfinite(low).all() and torch.isfinite(high).all(), delta
         assert (low < 0).all() and (high > 0).all()
+
+
+def test_a_tensor_delta_takes_the_steps_of_its_known_bound():
+    """A tensor delta (a compiled graph's, an accelerator's) cannot be read for the
+    Newton steps: ``delta_max`` picks them, and the epsilon rule's bound holds for every
+    eps < 1 on the upper side (none on the lower side, which grows without bound)."""
+    from torchrl_trgppo.bounds import gaussian_auto_delta, gaussian_auto_delta_max
+
+    z = _hard_z(6, seed=3)
+    for d in (1, 3, 6, 17):
+        bound = gaussian_auto_delta_max(d, "exact")
+        for eps in np.linspace(0.0, 0.999, 50):
+            assert gaussian_auto_delta(float(eps), d, "exact") <= bound
+    assert gaussian_auto_delta_max(6, "exact", "lower") is None
+    delta = 0.0054
+    want = gaussian_log_bounds(z, delta)
+    for delta_max in (None, gaussian_auto_delta_max(6, "exact"), 0.01):
+        got = gaussian_log_bounds(z, torch.tensor(delta, dtype=torch.float64), delta_max=delta_max)
+        for a, b in zip(got, want):
+            torch.testing.assert_close(a, b, rtol=1e-9, atol=0)
