@@ -1,0 +1,56 @@
+"""The built documentation, as a reader's browser shows it (headless Chromium)."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+DOCS = Path(__file__).resolve().parents[1] / "docs"
+
+
+def _chromium() -> str:
+    for name in ("chromium", "chromium-browser", "google-chrome"):
+        path = shutil.which(name)
+        if path:
+            return path
+    pytest.skip("headless Chromium is not installed (Debian: apt-get install chromium)")
+
+
+def _rendered(chromium: str, page: Path) -> str:
+    """The page's DOM after its scripts ran (MathJax typesets on load)."""
+    result = subprocess.run(
+        [chromium, "--headless=new", "--no-sandbox", "--disable-gpu",
+         "--virtual-time-budget=20000", "--dump-dom", page.as_uri()],
+        capture_output=True, text=True, timeout=180, check=True,
+    )  # fmt: skip
+    return result.stdout
+
+
+@pytest.mark.slow
+def test_the_docs_render_their_math_offline_and_list_the_api(tmp_path):
+    chromium = _chromium()
+    from sphinx.cmd.build import build_main
+
+    out = tmp_path / "html"
+    assert build_main(["-W", "--keep-going", "-q", "-b", "html", str(DOCS), str(out)]) == 0
+    math_page = (out / "math.html").read_text()
+    # typeset from the site's own copy of MathJax, no network
+    assert re.search(r'src="_static/mathjax/[^"]+\.js"', math_page)
+    assert "cdn.jsdelivr" not in math_page and "https://cdn" not in math_page
+    formulas = math_page.count('class="math notranslate')
+    dom = _rendered(chromium, out / "math.html")
+    rendered = dom.count("<mjx-container")
+    assert formulas >= 10 and rendered >= formulas, (formulas, rendered)
+    assert "<mjx-merror" not in dom  # a formula MathJax could not parse
+    api = _rendered(chromium, out / "api.html")
+    assert api.count("<mjx-container") > 0
+    names = ("TRGClipPPOLoss", "KLToClip", "gaussian_log_bounds", "discrete_log_bounds",
+             "truncate_log_bounds", "gaussian_delta_from_epsilon",
+             "discrete_delta_from_epsilon", "resolve_delta", "trgppo_log_bounds")  # fmt: skip
+    for name in names:
+        # each documented under its signature: its name as the entry's title
+        assert f'<span class="pre">{name}</span></span><span class="sig-paren">' in api, name
