@@ -147,7 +147,15 @@ def test_stop_at_frames_then_resume_keeps_the_schedules(tmp_path):
     assert drop(resumed) == drop(straight)
 
 
-@pytest.mark.parametrize("extra", [["env=cartpole"], ["num_seeds=2", "protocol=paper"]])
+@pytest.mark.parametrize(
+    "extra",
+    [
+        ["env=cartpole"],
+        ["num_seeds=2", "protocol=paper"],
+        # the emulator, the max-pool frames, the frame stack, lives (ALE's cloneState)
+        pytest.param(["env=pong", "collector.num_envs=2"], marks=pytest.mark.slow),
+    ],
+)
 def test_resume_is_an_exact_continuation(tmp_path, extra):
     common = ["env=hopper", "total_frames=1280", "checkpoint_every=256", *SMALL, *extra]
     Trainer(cfg_for(*common, "stop_at_frames=512"), tmp_path / "a").run(progress=False)

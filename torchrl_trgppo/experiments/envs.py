@@ -247,13 +247,15 @@ def load_normalization_state(env: gym.Env, state: dict[str, torch.Tensor]) -> No
 
 def episode_state(env: gym.Env) -> dict | None:
     """Everything an unfinished episode needs to go on exactly after a resume, as
-    checkpointable data, or ``None`` for an environment this cannot capture (Atari).
+    checkpointable data, or ``None`` for an environment this cannot capture.
 
     MuJoCo tasks: the simulator's full integration state (``mj_getState`` with
     ``mjSTATE_INTEGRATION``: time, positions, velocities, actuators, warm start); classic
-    control: the task's ``state``; both: the environment's random generator (its next
-    reset), the time limit's step count, the running raw return and the normaliser's
-    running discounted return.
+    control: the task's ``state``; Atari: the emulator (ALE's ``cloneState`` with its
+    random generator, serialised), the preprocessing's last two raw frames (max-pooled
+    into the next observation), lives and game-over flag, and the frame stack; all: the
+    environment's random generator (its next reset and no-op count), the time limit's
+    step count, the running raw return and the normaliser's running discounted return.
     """
     import json
 
@@ -266,7 +268,9 @@ def episode_state(env: gym.Env) -> dict | None:
         state = np.empty(mujoco.mj_stateSize(u.model, spec))
         mujoco.mj_getState(u.model, u.data, state, spec)
         out["mujoco"] = torch.from_numpy(state)
-    elif getattr(u, "state", None) is not None and not hasattr(u, "ale"):
+    elif hasattr(u, "ale"):
+        out["atari"] = _atari_state(env)
+    elif getattr(u, "state", None) is not None:
         out["state"] = torch.as_tensor(np.asarray(u.state, dtype=np.float64))
         out["steps_beyond_terminated"] = getattr(u, "steps_beyond_terminated", None)
     else:
@@ -293,6 +297,8 @@ def load_episode_state(env: gym.Env, state: dict) -> None:
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
         mujoco.mj_setState(u.model, u.data, state["mujoco"].numpy().copy(), spec)
         mujoco.mj_forward(u.model, u.data)
+    elif "atari" in state:
+        _load_atari_state(env, state["atari"])
     else:
         u.state = state["state"].numpy().copy()
         if state.get("steps_beyond_terminated", None) is not None or hasattr(
@@ -308,3 +314,35 @@ def load_episode_state(env: gym.Env, state: dict) -> None:
     norm = _find(env, BaselinesNormalize)
     if norm is not None and state["norm_ret"] is not None:
         norm.ret = state["norm_ret"]
+
+
+def _atari_state(env: gym.Env) -> dict:
+    u = env.unwrapped
+    out = {
+        "ale": torch.frombuffer(bytearray(u.ale.cloneState(include_rng=True).serialize()),
+                                dtype=torch.uint8),
+    }  # fmt: skip
+    prep = _find(env, gym.wrappers.AtariPreprocessing)
+    if prep is not None:
+        out["obs_buffer"] = [torch.from_numpy(np.array(b)) for b in prep.obs_buffer]
+        out["lives"], out["game_over"] = int(prep.lives), bool(prep.game_over)
+    stack = _find(env, gym.wrappers.FrameStackObservation)
+    if stack is not None:
+        out["obs_queue"] = [torch.from_numpy(np.array(f)) for f in stack.obs_queue]
+    return out
+
+
+def _load_atari_state(env: gym.Env, state: dict) -> None:
+    import ale_py
+
+    u = env.unwrapped
+    u.ale.restoreState(ale_py.ALEState(state["ale"].numpy().tobytes()))
+    prep = _find(env, gym.wrappers.AtariPreprocessing)
+    if prep is not None:
+        for buf, saved in zip(prep.obs_buffer, state["obs_buffer"]):
+            buf[...] = saved.numpy()
+        prep.lives, prep.game_over = state["lives"], state["game_over"]
+    stack = _find(env, gym.wrappers.FrameStackObservation)
+    if stack is not None:
+        stack.obs_queue.clear()
+        stack.obs_queue.extend(f.numpy().copy() for f in state["obs_queue"])
