@@ -116,3 +116,27 @@ def test_report_reads_protocols_apart(tmp_path):
     assert "| paper | hopper | ppo | 1 |" in table and "Paper-style" in table
     with open(out / "summary.csv") as f:
         assert {r["protocol"] for r in csv.DictReader(f)} == {"modern", "paper"}
+
+
+def test_a_cells_intervals_depend_on_its_own_runs_only():
+    """Adding a task (or an algorithm) to the report leaves every other cell's bootstrap
+    intervals as they were: each cell draws from a stream of its own."""
+    from torchrl_trgppo.experiments.statistics import rliable_statistics
+
+    rng = np.random.default_rng(0)
+
+    def cell(env, algo, mean):
+        return [{"protocol": "paper", "env": env, "algo": algo, "seed": k,
+                 "avg_return_last40": float(mean + 100 * rng.standard_normal())}
+                for k in range(10)]  # fmt: skip
+
+    hopper = cell("hopper", "ppo", 2000) + cell("hopper", "trgppo_paper", 2100)
+    cheetah = cell("halfcheetah", "ppo", 3000) + cell("halfcheetah", "trgppo_paper", 3900)
+    ids = {}  # no random-policy returns needed: the aggregate is left out
+    alone = rliable_statistics(hopper, ids, reps=500)["paper"]
+    both = rliable_statistics(cheetah + hopper, ids, reps=500)["paper"]
+    assert alone["tasks"]["hopper"] == both["tasks"]["hopper"]
+    assert (
+        alone["probability_of_improvement"]["hopper"]
+        == both["probability_of_improvement"]["hopper"]
+    )

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +46,25 @@ def random_policy_return(env_id: str, episodes: int = 20, seed: int = 0) -> floa
         total.append(ret)
     env.close()
     return float(np.mean(total))
+
+
+def _estimates(cell: tuple, *args, **kwargs):
+    """``rly.get_interval_estimates`` with a bootstrap stream of the cell's own, so a
+    cell's intervals depend on its own runs only, the same on every run of the report.
+
+    rliable 1.2's ``StratifiedBootstrap.update_indices`` draws from numpy's global
+    generator (``np.random.choice``) whatever ``random_state`` says, so the global
+    generator is seeded from the cell for the call and restored after.
+    """
+    from rliable import library as rly
+
+    seed = zlib.crc32("/".join(str(c) for c in cell).encode())
+    saved = np.random.get_state()  # noqa: NPY002 (rliable reads the legacy global one)
+    np.random.seed(seed)  # noqa: NPY002
+    try:
+        return rly.get_interval_estimates(*args, random_state=np.random.RandomState(seed), **kwargs)
+    finally:
+        np.random.set_state(saved)  # noqa: NPY002
 
 
 def _interval(point, ci, reps_note=None) -> list[float]:
@@ -78,7 +98,6 @@ def rliable_statistics(runs: list[dict], env_ids: dict[str, str], reps: int = 20
         random policy's and PPO's mean return); every interval is
         ``[point, low, high]``.
     """
-    from rliable import library as rly
     from rliable import metrics
 
     out: dict = {}
@@ -86,7 +105,6 @@ def rliable_statistics(runs: list[dict], env_ids: dict[str, str], reps: int = 20
         mine = [r for r in runs if r.get("protocol", "modern") == protocol]
         envs = sorted({r["env"] for r in mine})
         algos = sorted({r["algo"] for r in mine})
-        rng = np.random.RandomState(seed)
         tasks: dict = {}
         for env in envs:
             tasks[env] = {}
@@ -96,11 +114,11 @@ def rliable_statistics(runs: list[dict], env_ids: dict[str, str], reps: int = 20
                     continue
                 entry = {"runs": len(x)}
                 if len(x) > 1:
-                    point, ci = rly.get_interval_estimates(
+                    point, ci = _estimates(
+                        (seed, protocol, env, algo),
                         {algo: x[:, None]},
                         lambda s: np.array([metrics.aggregate_iqm(s), metrics.aggregate_mean(s)]),
                         reps=reps,
-                        random_state=rng,
                     )
                     entry["iqm"] = _interval(point[algo][0], ci[algo][:, 0])
                     entry["mean"] = _interval(point[algo][1], ci[algo][:, 1])
@@ -115,11 +133,11 @@ def rliable_statistics(runs: list[dict], env_ids: dict[str, str], reps: int = 20
                 if len(x) < 2 or len(base) < 2:
                     continue
                 key = f"{algo},{BASELINE}"
-                point, ci = rly.get_interval_estimates(
+                point, ci = _estimates(
+                    (seed, protocol, env, key),
                     {key: (x[:, None], base[:, None])},
                     metrics.probability_of_improvement,
                     reps=reps,
-                    random_state=rng,
                 )
                 poi.setdefault(env, {})[f"{algo} > {BASELINE}"] = _interval(
                     point[key], ci[key][:, 0]
@@ -148,11 +166,11 @@ def rliable_statistics(runs: list[dict], env_ids: dict[str, str], reps: int = 20
                 ], axis=1)  # fmt: skip
                 matrices[algo] = m
             if matrices:
-                point, ci = rly.get_interval_estimates(
+                point, ci = _estimates(
+                    (seed, protocol, "aggregate", algo),
                     matrices,
                     lambda s: np.array([metrics.aggregate_iqm(s), metrics.aggregate_mean(s)]),
                     reps=reps,
-                    random_state=rng,
                 )
                 for algo in matrices:
                     aggregate[algo] = {
@@ -166,11 +184,11 @@ def rliable_statistics(runs: list[dict], env_ids: dict[str, str], reps: int = 20
                         if algo not in matrices:
                             continue
                         key = f"{algo},{BASELINE}"
-                        point, ci = rly.get_interval_estimates(
+                        point, ci = _estimates(
+                            (seed, protocol, "aggregate", key),
                             {key: (matrices[algo], matrices[BASELINE])},
                             metrics.probability_of_improvement,
                             reps=reps,
-                            random_state=rng,
                         )
                         aggregate.setdefault("probability_of_improvement", {})[
                             f"{algo} > {BASELINE}"
