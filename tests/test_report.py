@@ -140,3 +140,7 @@ def test_a_cells_intervals_depend_on_its_own_runs_only():
         alone["probability_of_improvement"]["hopper"]
         == both["probability_of_improvement"]["hopper"]
     )
+    # and the table's interval is the statistics file's, whatever order the runs come in
+    ppo = [r["avg_return_last40"] for r in hopper if r["algo"] == "ppo"]
+    table = report.iqm_with_ci(ppo[::-1], reps=500, cell=("paper", "hopper", "ppo"))
+    assert list(table) == alone["tasks"]["hopper"]["ppo"]["iqm"]

@@ -178,18 +178,22 @@ def summarize_metrics(path: str | Path, total_frames: int | None = None, thresho
     }
 
 
-def iqm_with_ci(values, reps: int = 2000, seed: int = 0) -> tuple[float, float, float]:
-    """Interquartile mean over runs and its 95% stratified-bootstrap interval (``rliable``)."""
-    from rliable import library as rly
+def iqm_with_ci(
+    values, reps: int = 2000, seed: int = 0, cell: tuple = ()
+) -> tuple[float, float, float]:
+    """Interquartile mean over runs and its 95% stratified-bootstrap interval (``rliable``).
+
+    ``cell``: ``(protocol, env, algo)``; the bootstrap stream is the cell's own, the one
+    ``statistics.json`` uses for it, so the table and that file give the same interval.
+    """
     from rliable import metrics
 
-    x = np.asarray([v for v in values if v is not None and np.isfinite(v)], dtype=float)
+    from torchrl_trgppo.experiments.statistics import _estimates
+
+    x = np.sort([v for v in values if v is not None and np.isfinite(v)]).astype(float)
     if len(x) < 2:
         return (float(x[0]) if len(x) else math.nan), math.nan, math.nan
-    point, ci = rly.get_interval_estimates(
-        {"x": x[:, None]}, metrics.aggregate_iqm, reps=reps,
-        random_state=np.random.RandomState(seed),
-    )  # fmt: skip
+    point, ci = _estimates((seed, *cell), {"x": x[:, None]}, metrics.aggregate_iqm, reps=reps)
     lo, hi = np.asarray(ci["x"]).reshape(-1)[:2]
     return float(point["x"]), float(lo), float(hi)
 
@@ -312,7 +316,7 @@ def write_table(runs: list[dict], out: Path) -> str:
         tt = [r["timesteps_to_threshold"] for r in rs]
         reached = [t for t in tt if t is not None]
         ret = [r["avg_return_last40"] for r in rs]
-        iqm, lo, hi = iqm_with_ci(ret)
+        iqm, lo, hi = iqm_with_ci(ret, cell=(protocol, env, algo))
         paper = PAPER_TABLE.get(env, {}).get(_paper_column(algo))
         paper_s = f"{paper[0]} / {paper[1]}" if paper else ""
         lines.append(

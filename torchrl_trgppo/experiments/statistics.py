@@ -77,7 +77,8 @@ def _scores(runs, protocol, env, algo) -> np.ndarray:
         for r in runs
         if r.get("protocol", "modern") == protocol and r["env"] == env and r["algo"] == algo
     ]
-    return np.asarray([v for v in vals if v is not None and np.isfinite(v)], dtype=float)
+    # sorted: the bootstrap's draws then pick the same runs whatever order they came in
+    return np.sort([v for v in vals if v is not None and np.isfinite(v)]).astype(float)
 
 
 def rliable_statistics(runs: list[dict], env_ids: dict[str, str], reps: int = 2000,
