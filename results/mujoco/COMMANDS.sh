@@ -3,7 +3,7 @@ python examples/train.py -m hydra/launcher=cores seed=0,1,2 env=hopper,walker2d,
     algo=ppo,trgppo progress=false logger=none hydra.sweep.dir=runs/mujoco
 # protocol=paper, 10 seeds per process (issue 14's sweep; one process per cell, a core each;
 # a cell that stopped resumes with resume=true hydra.run.dir=<its seeds0-9 folder>):
-python examples/train.py -m protocol=paper env=hopper,walker2d,halfcheetah \
+python examples/train.py -m protocol=paper env=hopper,walker2d,halfcheetah,swimmer,reacher \
     algo=ppo,trgppo_paper,trgppo num_seeds=10 seed=0 progress=false hydra.sweep.dir=runs/sweep14
 python -m torchrl_trgppo.experiments.report runs/sweep14 results/mujoco --copy-metrics
 # then, from the committed metrics.csv files alone (this file is read for this block):
