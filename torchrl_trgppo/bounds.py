@@ -370,7 +370,7 @@ def trgppo_log_bounds(
     Returns:
         ``(log_low, log_high)`` of shape ``B``.
     """
-    clip_epsilon = _host_epsilon(clip_epsilon)
+    clip_epsilon = host_epsilon(clip_epsilon)
     if not is_discrete(dist):
         loc, scale, squash = gaussian_parts(dist)
         limits = None if squash is None else squash_limits(squash.low, squash.high, loc.device)
@@ -390,7 +390,9 @@ def trgppo_log_bounds(
     return _finish(log_low, log_high, clip_epsilon, truncate, anneal_factor)
 
 
-def _host_epsilon(clip_epsilon):
+def host_epsilon(clip_epsilon):
+    """``clip_epsilon`` as a number where reading it costs no synchronisation (a CPU
+    tensor, eager), else as given."""
     if (
         isinstance(clip_epsilon, torch.Tensor)
         and clip_epsilon.device.type == "cpu"

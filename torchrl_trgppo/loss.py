@@ -18,6 +18,7 @@ from torchrl_trgppo.bounds import (
     gaussian_auto_delta,
     gaussian_auto_delta_max,
     gaussian_sample_log_bounds,
+    host_epsilon,
     is_discrete,
     old_distribution,
     policy_kl,
@@ -306,11 +307,7 @@ class TRGClipPPOLoss(ClipPPOLoss):
         return truncate_log_bounds(log_low.detach(), log_high.detach(), self._host_epsilon())
 
     def _host_epsilon(self):
-        eps = self.clip_epsilon
-        if isinstance(eps, torch.Tensor) and eps.device.type == "cpu":
-            if not torch.compiler.is_compiling():
-                return float(eps)  # a CPU read synchronises nothing; saves tensor ops
-        return eps
+        return host_epsilon(self.clip_epsilon)
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
