@@ -270,6 +270,26 @@ def test_gaussian_steps_table(method):
                 assert err < 1e-9, (method, delta, d, steps, err)
 
 
+def test_gaussian_start_is_third_order():
+    """The solver's start inverts the KL series to third order in the odds: its error
+    falls as delta^(3/2) (the second-order start's as delta^(1/2)), on both sides, for
+    spread-out and for one-coordinate z. Fails if a coefficient of the series is off."""
+    c = kl2clip._constants(torch.float64, "cpu")
+    z2 = _hard_z(6, seed=3)[:400].pow(2)
+    z2 = torch.cat([z2, torch.tensor([[25.0, 0, 0, 0, 0, 0], [1e4, 1e-3, 0, 0, 0, 0]])])
+    errors = []
+    for delta in (1e-4, 1e-6):
+        dl = torch.tensor(delta, dtype=torch.float64)
+        root = kl2clip._gaussian_roots(z2, dl, 40)  # [2, n]
+        p_low = z2.amax(-1).reciprocal().clamp(max=math.exp(2 * delta / 6 + 1) * 8)
+        ends, _ = kl2clip._family_ends(p_low, c)
+        eta = kl2clip._gaussian_start(z2, dl, ends, c.sides.view(2, 1, 1), c).squeeze(-1)
+        odds = root.abs() / (ends.squeeze(-1) - root.abs())
+        errors.append((eta - odds.log()).abs().max().item())
+    assert errors[0] < 1e-5, errors
+    assert errors[0] / errors[1] > 300, errors  # delta / 100 -> error / 1000
+
+
 def test_gaussian_bounds_are_accurate_for_large_delta():
     """Up to delta = 10 the bounds' KL equals delta (a wide trust region takes more
     steps, chosen from the delta); beyond it the bounds refuse, by name."""

@@ -57,14 +57,17 @@ _DISCRETE_NEWTON_STEPS = 6
 # reductions), known on the host: (largest delta, steps). Each row brings the log bound
 # within 1e-9 (relative) of the converged one for any z, |z| up to 1e6 and d up to 100
 # (tests/test_kl2clip.py::test_gaussian_steps_table); a tensor delta gets the last row.
-# At 64-sample minibatches every step is dispatch cost: the deltas that delta="auto"
-# gives at eps = 0.2 (0.002-0.04) take three.
+# At 64-sample minibatches every step is dispatch cost: from the third-order start the
+# deltas that delta="auto" gives at eps = 0.2 (0.0003-0.038 for d = 100 to 1) take two.
 _MAX_GAUSSIAN_DELTA = 10.0
-_GAUSSIAN_STEPS = ((0.05, 3), (0.3, 4), (1.0, 5), (2.0, 6), (5.0, 8), (_MAX_GAUSSIAN_DELTA, 11))
+_GAUSSIAN_STEPS = ((0.04, 2), (0.3, 3), (1.0, 4), (2.0, 5), (5.0, 7), (_MAX_GAUSSIAN_DELTA, 11))
 # method="reference": along its family KL(new || old) stops increasing for rho < 0.25
 # once delta/d > 0.259 (a second root appears); 7 steps are checked up to 0.18 (4e-15)
 _REFERENCE_MAX_DELTA_PER_DIM = 0.18
 _REFERENCE_STEPS = ((0.005, 3), (0.05, 4), (0.1, 6), (_REFERENCE_MAX_DELTA_PER_DIM, 7))
+# z^2 beyond this is capped in the Gaussian solver's start where the computation runs in
+# float32 (z^8 must stay finite); float64 needs no cap.
+_START_MAX_Z2 = 1e4
 # Whitened distances beyond this are treated as this: no policy samples there and
 # z**4 must stay finite in float32.
 _MAX_ABS_Z = 1e6
@@ -393,6 +396,17 @@ class _Constants:
         self.four = c(4.0)
         self.sides = torch.tensor([-1.0, 1.0], dtype=dtype, device=device)
         self.tiny = torch.finfo(dtype).tiny
+        self._dtype, self._device = dtype, device
+        self._start: dict = {}
+
+    def start_coefficients(self, d: int, ndim: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(offsets, signs)`` of :func:`_gaussian_start`'s series, ``[3, 1, ...]``."""
+        key = (d, ndim)
+        if key not in self._start:
+            signs = torch.tensor([1.0, -4 / 3, 1.5], dtype=self._dtype, device=self._device)
+            signs = signs.view(3, *([1] * ndim))
+            self._start[key] = (signs.abs() * d, signs)
+        return self._start[key]
 
 
 _CONSTANTS: dict = {}
@@ -467,30 +481,47 @@ def _reverse_family_log_ratio(tau: torch.Tensor, a2: torch.Tensor, c: _Constants
 _MAX_ETA_STEP = 4.0
 
 
+def _family_ends(p_low: torch.Tensor, c: _Constants) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(ends, signed_ends)`` of shape ``[2, *batch, 1]``: ``|tau|`` and ``tau`` at the
+    two ends of the family, below (``-p_low``) and above (1). The trailing 1 broadcasts
+    against the action dimension."""
+    p_low = p_low.unsqueeze(-1)
+    ends = torch.stack([p_low, torch.ones_like(p_low)])
+    return ends, ends * c.sides.view(2, *([1] * p_low.ndim))
+
+
+def _quadratic_start(
+    z2: torch.Tensor, delta: torch.Tensor, ends: torch.Tensor, c: _Constants
+) -> torch.Tensor:
+    """``eta`` at the second-order root ``KL ~ tau^2/4 sum(z^4 + 1)``."""
+    log_tq = torch.log(delta * c.four / (z2 * z2 + c.one).sum(-1, keepdim=True)) * c.half
+    return log_tq - torch.log(ends)
+
+
 def _family_roots(
-    kl2_and_slope, z2: torch.Tensor, delta: torch.Tensor, p_low: torch.Tensor, steps: int
+    kl2_and_slope,
+    z2: torch.Tensor,
+    delta: torch.Tensor,
+    ends: torch.Tensor,
+    signed_ends: torch.Tensor,
+    eta: torch.Tensor,
+    steps: int,
 ) -> torch.Tensor:
     """``tau`` of shape ``[2, ...]``: the roots of ``KL(tau) = delta`` below and above 0.
 
     KL is increasing in ``|tau|`` on each side and blows up at the ends of the family
     (``tau -> 1`` and ``tau -> -p_low``). Newton runs on ``log KL`` against
-    ``eta = logit(|tau| / p)``, ``p`` the end of the side: the domain becomes the whole
-    line, so no step can leave it, and ``log KL`` is nearly linear in ``eta`` at both
-    ends (slope 2 as ``tau -> 0``, where ``KL ~ tau^2``; slope 1 at a pole, where
-    ``KL ~ 1/(p - |tau|)``), so Newton converges from the second-order start
-    ``KL ~ tau^2/4 sum(z^4 + 1)`` in a few steps for small and large delta alike. Steps
-    are capped at ``_MAX_ETA_STEP`` (the safeguard against a flat stretch). Both sides
-    run as one stacked batch to halve the kernel launches.
+    ``eta = logit(|tau| / p)``, ``p`` the end of the side, from the start ``eta``: the
+    domain becomes the whole line, so no step can leave it, and ``log KL`` is nearly
+    linear in ``eta`` at both ends (slope 2 as ``tau -> 0``, where ``KL ~ tau^2``; slope
+    1 at a pole, where ``KL ~ 1/(p - |tau|)``), so Newton converges from a series start
+    in a few steps for small and large delta alike. Steps are capped at
+    ``_MAX_ETA_STEP`` (the safeguard against a flat stretch). Both sides run as one
+    stacked batch to halve the kernel launches.
     """
     c = _constants(z2.dtype, z2.device)
-    # shapes [2, *batch, 1]: the trailing 1 broadcasts against the action dimension
-    p_low = p_low.unsqueeze(-1)
-    ends = torch.stack([p_low, torch.ones_like(p_low)])
-    signed_ends = ends * c.sides.view(2, *([1] * p_low.ndim))
     if delta.ndim:
         delta = delta.unsqueeze(-1)
-    log_tq = torch.log(delta * c.four / (z2 * z2 + c.one).sum(-1, keepdim=True)) * c.half
-    eta = log_tq - torch.log(ends)
     inv_2delta = (delta * c.two).reciprocal()
     z2 = z2.expand(2, *z2.shape)
     for _ in range(steps):
@@ -504,6 +535,45 @@ def _family_roots(
     return (signed_ends * torch.sigmoid(eta)).squeeze(-1)
 
 
+def _gaussian_start(
+    z2: torch.Tensor, delta: torch.Tensor, ends: torch.Tensor, signs: torch.Tensor, c
+) -> torch.Tensor:
+    """Starting ``eta`` of the exact family: its root to third order in the odds.
+
+    ``2 KL = sum_n (n-1)/n tau^n (d + (-1)^n S_2n)``, ``S_k = sum_i z_i^k`` (the series
+    of both brackets of :func:`_gaussian_kl2_and_slope`). In the odds
+    ``u = |tau| / (p - |tau|) = e^eta`` of a side it inverts to
+    ``u = u0 + (u0^2 - s k3 / 2 u0) + (u0^3 - s k3 u0^2 + (5/8 k3^2 - k4 / 2) u0)``, with
+    ``s`` the side's sign, ``q = sqrt(4 delta / (d + S4))``, ``u0 = q / p``,
+    ``k3 = 4/3 q (d - S6) / (d + S4)`` and ``k4 = 3/2 q^2 (d + S8) / (d + S4)``. Where
+    one coordinate dominates below it is the Lambert-W series of
+    ``u - log(1 + u) = 2 delta``, ``u = q + q^2/3 + q^3/36``. From it two Newton steps
+    reach 1e-10 up to delta = 0.04, where the second-order start ``u0`` needs three: a
+    step costs more than this start. The factor ``u / u0`` is bounded to ``[1/4, 4]``
+    for the large deltas where the series does not hold (Newton then takes more steps).
+    """
+    if z2.dtype != torch.float64:  # keep z^8 finite in float32: a start needs no tails
+        z2 = z2.clamp(max=_START_MAX_Z2)
+    # products, not pow: a tensor exponent costs 30 us here, a product 1.6 us
+    z4 = z2 * z2
+    sums = torch.stack([z4, z4 * z2, z4 * z4]).sum(-1, keepdim=True)  # S4, S6, S8
+    offsets, signs3 = c.start_coefficients(z2.shape[-1], z2.ndim)
+    # (d + S4, 4/3 (d - S6), 3/2 (d + S8)), each [*batch, 1]
+    den, n3, n4 = torch.addcmul(offsets, sums, signs3).unbind(0)
+    if delta.ndim:
+        delta = delta.unsqueeze(-1)
+    q2 = delta * c.four / den
+    q = q2.sqrt()
+    k3 = n3 / den * q
+    k4 = n4 / den * q2
+    base = torch.addcmul(torch.add(c.one, k4, alpha=-0.5), k3, k3, value=0.625)
+    sk3 = signs * k3
+    u0 = q / ends  # [2, *batch, 1]
+    h = torch.addcmul(base, u0, (u0 - sk3).add_(c.one))
+    h = torch.add(h, sk3, alpha=-0.5).clamp_(0.25, 4.0)
+    return torch.log(u0 * h)
+
+
 def _gaussian_roots(
     z2: torch.Tensor, delta: torch.Tensor, steps: int, host_delta: float | None = None
 ) -> torch.Tensor:
@@ -512,15 +582,18 @@ def _gaussian_roots(
     # part is below the whole KL, so the root lies inside, and a cap far beyond the root
     # keeps log KL steep there (z = 0 has no pole at all). host_delta: delta as a
     # number, when known, so the cap costs no tensor op.
+    c = _constants(z2.dtype, z2.device)
     d = z2.shape[-1]
+    z2_max = z2.amax(-1)
     if host_delta is not None:
         no_pole = math.exp(2.0 * host_delta / d + 1.0) * 8.0
-        p_low = z2.amax(-1).reciprocal().clamp(max=no_pole)
+        p_low = z2_max.reciprocal().clamp(max=no_pole)
     else:
-        c = _constants(z2.dtype, z2.device)
         no_pole = torch.exp(delta * (2.0 / d) + c.one) * 8.0
-        p_low = torch.minimum(z2.amax(-1).reciprocal(), no_pole)
-    return _family_roots(_gaussian_kl2_and_slope, z2, delta, p_low, steps)
+        p_low = torch.minimum(z2_max.reciprocal(), no_pole)
+    ends, signed_ends = _family_ends(p_low, c)
+    eta = _gaussian_start(z2, delta, ends, c.sides.view(2, *([1] * z2.ndim)), c)
+    return _family_roots(_gaussian_kl2_and_slope, z2, delta, ends, signed_ends, eta, steps)
 
 
 def _gaussian_root_log_ratio(tau: torch.Tensor, z2: torch.Tensor, delta, c: _Constants):
@@ -539,7 +612,10 @@ def _reverse_roots(a2: torch.Tensor, delta: torch.Tensor, steps: int) -> torch.T
     a2s = a2.squeeze(-1)
     pole = 2 / (a2s + torch.sqrt(a2s * a2s + 4 * a2s))
     p_low = torch.where(a2s > 0, pole, torch.exp(2 * delta + 1) * 8.0)
-    return _family_roots(_reverse_family_kl2_and_slope, a2, delta, p_low, steps)
+    c = _constants(a2.dtype, a2.device)
+    ends, signed_ends = _family_ends(p_low, c)
+    eta = _quadratic_start(a2, delta.unsqueeze(-1) if delta.ndim else delta, ends, c)
+    return _family_roots(_reverse_family_kl2_and_slope, a2, delta, ends, signed_ends, eta, steps)
 
 
 def gaussian_log_bounds(
