@@ -144,3 +144,29 @@ def test_a_cells_intervals_depend_on_its_own_runs_only():
     ppo = [r["avg_return_last40"] for r in hopper if r["algo"] == "ppo"]
     table = report.iqm_with_ci(ppo[::-1], reps=500, cell=("paper", "hopper", "ppo"))
     assert list(table) == alone["tasks"]["hopper"]["ppo"]["iqm"]
+
+
+def test_aggregate_covers_the_tasks_each_algorithm_ran():
+    """A task PPO ran but a challenger has not yet (an unfinished cell) drops out of that
+    challenger's aggregate and its probability of improvement, not the challenger: both
+    are over the tasks it ran, and say which."""
+    from torchrl_trgppo.experiments.statistics import rliable_statistics
+
+    rng = np.random.default_rng(1)
+
+    def cell(env, algo, mean):
+        return [{"protocol": "paper", "env": env, "algo": algo, "seed": k,
+                 "avg_return_last40": float(mean + 50 * rng.standard_normal())}
+                for k in range(6)]  # fmt: skip
+
+    runs = (cell("hopper", "ppo", 2000) + cell("hopper", "trgppo_paper", 2400)
+            + cell("walker2d", "ppo", 1700) + cell("walker2d", "trgppo_paper", 2100)
+            + cell("swimmer", "ppo", 100))  # fmt: skip
+    ids = {"hopper": "Hopper-v5", "walker2d": "Walker2d-v5", "swimmer": "Swimmer-v5"}
+    agg = rliable_statistics(runs, ids, reps=300)["paper"]["aggregate"]
+    assert agg["ppo"]["tasks"] == ["hopper", "swimmer", "walker2d"]
+    assert agg["trgppo_paper"]["tasks"] == ["hopper", "walker2d"]
+    name = "trgppo_paper > ppo"
+    assert agg["probability_of_improvement_tasks"][name] == ["hopper", "walker2d"]
+    p, low, high = agg["probability_of_improvement"][name]
+    assert 0.5 < low <= p <= high <= 1  # 400 ahead on both tasks, spread 50

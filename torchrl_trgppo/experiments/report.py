@@ -574,11 +574,11 @@ def statistics_table(stats: dict) -> str:
                 )
         agg = s["aggregate"]
         for algo, e in agg.items():
-            if algo == "probability_of_improvement":
+            if algo.startswith("probability_of_improvement"):
                 continue
             poi = agg.get("probability_of_improvement", {}).get(f"{algo} > ppo")
             lines.append(
-                f"| {protocol} | all ({len(e['tasks'])}), PPO-normalised | {algo} | "
+                f"| {protocol} | all ({', '.join(e['tasks'])}), PPO-normalised | {algo} | "
                 f"{e['runs_per_task']}/task | {iv(e['normalised_iqm'], 2)} | "
                 f"{iv(e['normalised_mean'], 2)} | {iv(poi, 2) if poi else ''} |"
             )

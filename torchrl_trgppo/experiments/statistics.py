@@ -48,6 +48,16 @@ def random_policy_return(env_id: str, episodes: int = 20, seed: int = 0) -> floa
     return float(np.mean(total))
 
 
+def _normalised(runs, protocol: str, norm: dict, algo: str, tasks: list, n: int) -> np.ndarray:
+    """``[n, len(tasks)]``: the first ``n`` runs' scores per task, normalised by the random
+    policy's (0) and PPO's mean (1)."""
+    return np.stack([
+        (_scores(runs, protocol, e, algo)[:n] - norm[e]["random"])
+        / (norm[e]["ppo"] - norm[e]["random"])
+        for e in tasks
+    ], axis=1)  # fmt: skip
+
+
 def _estimates(cell: tuple, *args, **kwargs):
     """``rly.get_interval_estimates`` with a bootstrap stream of the cell's own, so a
     cell's intervals depend on its own runs only, the same on every run of the report.
@@ -154,46 +164,53 @@ def rliable_statistics(runs: list[dict], env_ids: dict[str, str], reps: int = 20
                 }
         aggregate: dict = {}
         matrices: dict = {}
-        if len(norm) >= 1:
-            tasks_n = sorted(norm)
-            for algo in algos:
-                cols = [_scores(mine, protocol, env, algo) for env in tasks_n]
-                n = min(len(c) for c in cols)
-                if n < 2:
+
+        # each algorithm over the tasks it ran (an unfinished cell drops its task from
+        # that algorithm's aggregate, not the algorithm), the same number of runs on each
+        algo_tasks = {}
+        for algo in algos:
+            tasks_n = [e for e in sorted(norm) if len(_scores(mine, protocol, e, algo)) >= 2]
+            if tasks_n:
+                n = min(len(_scores(mine, protocol, e, algo)) for e in tasks_n)
+                algo_tasks[algo] = tasks_n
+                matrices[algo] = _normalised(mine, protocol, norm, algo, tasks_n, n)
+        if matrices:
+            point, ci = _estimates(
+                (seed, protocol, "aggregate"),
+                matrices,
+                lambda s: np.array([metrics.aggregate_iqm(s), metrics.aggregate_mean(s)]),
+                reps=reps,
+            )
+            for algo in matrices:
+                aggregate[algo] = {
+                    "runs_per_task": int(matrices[algo].shape[0]),
+                    "tasks": algo_tasks[algo],
+                    "normalised_iqm": _interval(point[algo][0], ci[algo][:, 0]),
+                    "normalised_mean": _interval(point[algo][1], ci[algo][:, 1]),
+                }
+            for algo in CHALLENGERS:
+                if algo not in matrices or BASELINE not in matrices:
                     continue
-                m = np.stack([
-                    (c[:n] - norm[e]["random"]) / (norm[e]["ppo"] - norm[e]["random"])
-                    for c, e in zip(cols, tasks_n)
-                ], axis=1)  # fmt: skip
-                matrices[algo] = m
-            if matrices:
+                # over the tasks both ran: the challenger's, PPO has them all
+                tasks_n = algo_tasks[algo]
+                n_base = min(len(_scores(mine, protocol, e, BASELINE)) for e in tasks_n)
+                key = f"{algo},{BASELINE}"
                 point, ci = _estimates(
-                    (seed, protocol, "aggregate", algo),
-                    matrices,
-                    lambda s: np.array([metrics.aggregate_iqm(s), metrics.aggregate_mean(s)]),
+                    (seed, protocol, "aggregate", key),
+                    {
+                        key: (
+                            matrices[algo],
+                            _normalised(mine, protocol, norm, BASELINE, tasks_n, n_base),
+                        )
+                    },
+                    metrics.probability_of_improvement,
                     reps=reps,
                 )
-                for algo in matrices:
-                    aggregate[algo] = {
-                        "runs_per_task": int(matrices[algo].shape[0]),
-                        "tasks": tasks_n,
-                        "normalised_iqm": _interval(point[algo][0], ci[algo][:, 0]),
-                        "normalised_mean": _interval(point[algo][1], ci[algo][:, 1]),
-                    }
-                if BASELINE in matrices:
-                    for algo in CHALLENGERS:
-                        if algo not in matrices:
-                            continue
-                        key = f"{algo},{BASELINE}"
-                        point, ci = _estimates(
-                            (seed, protocol, "aggregate", key),
-                            {key: (matrices[algo], matrices[BASELINE])},
-                            metrics.probability_of_improvement,
-                            reps=reps,
-                        )
-                        aggregate.setdefault("probability_of_improvement", {})[
-                            f"{algo} > {BASELINE}"
-                        ] = _interval(point[key], ci[key][:, 0])
+                name = f"{algo} > {BASELINE}"
+                aggregate.setdefault("probability_of_improvement", {})[name] = _interval(
+                    point[key], ci[key][:, 0]
+                )
+                aggregate.setdefault("probability_of_improvement_tasks", {})[name] = tasks_n
         out[protocol] = {
             "tasks": tasks,
             "probability_of_improvement": poi,
@@ -236,8 +253,10 @@ def plot_statistics(stats: dict, out: Path) -> list[Path]:
         for env, entries in s["probability_of_improvement"].items():
             for name, (p, lo, hi) in entries.items():
                 pairs[f"{name.split(' > ')[0]} ({env}),ppo"] = (p, lo, hi)
-        for name, (p, lo, hi) in s["aggregate"].get("probability_of_improvement", {}).items():
-            pairs[f"{name.split(' > ')[0]} (all tasks),ppo"] = (p, lo, hi)
+        agg = s["aggregate"]
+        for name, (p, lo, hi) in agg.get("probability_of_improvement", {}).items():
+            n_tasks = len(agg["probability_of_improvement_tasks"][name])
+            pairs[f"{name.split(' > ')[0]} ({n_tasks} tasks),ppo"] = (p, lo, hi)
         if pairs:
             fig, ax = plt.subplots(figsize=(7, 0.4 * len(pairs) + 1.6), dpi=120)
             plot_utils.plot_probability_of_improvement(
