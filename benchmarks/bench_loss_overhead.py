@@ -4,7 +4,8 @@ The actor is the one TorchRL's ``sota-implementations/ppo/ppo_mujoco.py`` builds
 HalfCheetah (17 observations, 6 actions, 64-64 tanh MLP, ``AddStateIndependentNormalScale``,
 ``TanhNormal``); each timed call is forward + backward of one 64-sample minibatch of a
 2048-sample batch, one thread. Printed, each as a ratio to ``ClipPPOLoss`` measured in
-the same run (interleaved rounds, median of rounds):
+the same run (interleaved rounds; the fastest round of each, as noise on a shared VM only
+adds time, and the median):
 
 * TRGClipPPOLoss computing the bounds itself (the two-line swap, no ``KLToClip``);
 * TRGClipPPOLoss reading the bounds ``KLToClip`` wrote once per batch (its one call per
@@ -79,6 +80,7 @@ def main(argv=None) -> None:
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--calls", type=int, default=320, help="minibatches per round")
     parser.add_argument("--no-compile", action="store_true")
+    parser.add_argument("--statistic", choices=("min", "median"), default="min", help="over rounds")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     actor, critic = make_actor_critic()
@@ -127,9 +129,13 @@ def main(argv=None) -> None:
         for name, (fn, mbs) in cases.items():
             times[name].append(time_calls(fn, mbs, args.calls))
         kl_cost.append(kl_to_clip_per_minibatch())
-    med = {name: statistics.median(t) for name, t in times.items()}
-    kl = statistics.median(kl_cost)
-    print(f"one thread, {MB}-sample minibatches, forward + backward, median of {args.rounds}")
+    pick = min if args.statistic == "min" else statistics.median
+    med = {name: pick(t) for name, t in times.items()}
+    kl = pick(kl_cost)
+    print(
+        f"one thread, {MB}-sample minibatches, forward + backward, {args.statistic} of "
+        f"{args.rounds} rounds"
+    )
     print(f"KLToClip, one call per {BATCH}-sample batch: {kl * UPDATES_PER_BATCH * 1e3:.2f} ms")
     rows = [
         ("ClipPPOLoss", "ClipPPOLoss", 0.0, "1.00"),
