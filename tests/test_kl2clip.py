@@ -290,6 +290,34 @@ def test_gaussian_start_is_third_order():
     assert errors[0] / errors[1] > 300, errors  # delta / 100 -> error / 1000
 
 
+def test_gaussian_bounds_do_not_depend_on_the_batch_layout():
+    """Samples laid out as [T, B, d] get the bounds they get as [T * B, d] (a batch
+    dimension is never read as the action dimension)."""
+    z = _hard_z(6, seed=5)[:120].float()
+    flat = gaussian_log_bounds(z, 0.02)
+    folded = gaussian_log_bounds(z.view(4, 30, 6), 0.02)
+    for a, b in zip(flat, folded):
+        torch.testing.assert_close(b.reshape(-1), a, rtol=1e-6, atol=0)
+
+
+def test_gaussian_start_in_float32():
+    """Where the solver runs in float32 (Apple's MPS has no float64) the series start
+    caps z^2 so that z^8 stays finite: the start is finite out to |z| = 1e6 and equal to
+    the float64 start where no cap applies."""
+    c32, c64 = kl2clip._constants(torch.float32, "cpu"), kl2clip._constants(torch.float64, "cpu")
+    z2 = _hard_z(6, seed=9).pow(2).clamp(max=1e12)
+    delta = torch.tensor(0.02)
+    p_low = z2.amax(-1).reciprocal().clamp(max=math.exp(2 * 0.02 / 6 + 1) * 8)
+    out = []
+    for c, dtype in ((c32, torch.float32), (c64, torch.float64)):
+        ends, _ = kl2clip._family_ends(p_low.to(dtype), c)
+        sides = c.sides.view(2, 1, 1)
+        out.append(kl2clip._gaussian_start(z2.to(dtype), delta.to(dtype), ends, sides, c))
+    assert torch.isfinite(out[0]).all()
+    small = z2.amax(-1) < 1e4
+    torch.testing.assert_close(out[0][:, small].double(), out[1][:, small], rtol=1e-4, atol=1e-4)
+
+
 def test_gaussian_bounds_are_accurate_for_large_delta():
     """Up to delta = 10 the bounds' KL equals delta (a wide trust region takes more
     steps, chosen from the delta); beyond it the bounds refuse, by name."""
