@@ -502,7 +502,6 @@ def _family_roots(
     kl2_and_slope,
     z2: torch.Tensor,
     delta: torch.Tensor,
-    ends: torch.Tensor,
     signed_ends: torch.Tensor,
     eta: torch.Tensor,
     steps: int,
@@ -593,7 +592,7 @@ def _gaussian_roots(
         p_low = torch.minimum(z2_max.reciprocal(), no_pole)
     ends, signed_ends = _family_ends(p_low, c)
     eta = _gaussian_start(z2, delta, ends, c.sides.view(2, *([1] * z2.ndim)), c)
-    return _family_roots(_gaussian_kl2_and_slope, z2, delta, ends, signed_ends, eta, steps)
+    return _family_roots(_gaussian_kl2_and_slope, z2, delta, signed_ends, eta, steps)
 
 
 def _gaussian_root_log_ratio(tau: torch.Tensor, z2: torch.Tensor, delta, c: _Constants):
@@ -615,7 +614,7 @@ def _reverse_roots(a2: torch.Tensor, delta: torch.Tensor, steps: int) -> torch.T
     c = _constants(a2.dtype, a2.device)
     ends, signed_ends = _family_ends(p_low, c)
     eta = _quadratic_start(a2, delta.unsqueeze(-1) if delta.ndim else delta, ends, c)
-    return _family_roots(_reverse_family_kl2_and_slope, a2, delta, ends, signed_ends, eta, steps)
+    return _family_roots(_reverse_family_kl2_and_slope, a2, delta, signed_ends, eta, steps)
 
 
 def gaussian_log_bounds(
