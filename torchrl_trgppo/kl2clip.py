@@ -522,7 +522,6 @@ def _family_roots(
     if delta.ndim:
         delta = delta.unsqueeze(-1)
     inv_2delta = (delta * c.two).reciprocal()
-    z2 = z2.expand(2, *z2.shape)
     for _ in range(steps):
         y = torch.sigmoid(eta)
         kl2, slope = kl2_and_slope(signed_ends * y, z2, c)
