@@ -696,3 +696,135 @@ def test_bounds_of_a_batch_with_several_dimensions_are_per_sample(dist_class):
         assert shaped[key].shape == shaped["action_log_prob"].shape == (4, B // 4)
         torch.testing.assert_close(shaped[key].reshape(-1), flat[key])
         torch.testing.assert_close(from_loss, shaped[key])
+
+
+LIMITS = {"low": -2 * torch.ones(ACT), "high": 3 * torch.ones(ACT)}
+
+
+@pytest.mark.parametrize(
+    "options",
+    [
+        {},
+        {"method": "isotropic"},
+        {"method": "reference"},
+        {"delta_side": "lower"},
+        {"truncate": False},
+        {"anneal_factor": 0.5},
+        {"clip_epsilon": 0.1},
+    ],
+    ids=lambda o: ",".join(f"{k}={v}" for k, v in o.items()) or "defaults",
+)
+@pytest.mark.parametrize("kind", ["fast", "rebuilt", "categorical"])
+def test_loss_bounds_equal_klto_clip_under_every_option(kind, options):
+    """Every TRGPPO setting reaches the bounds the loss computes itself, on both of its
+    Gaussian paths (the stored loc/scale, here of a TanhNormal on [-2, 3], and the
+    rebuilt distribution of tanh_loc=True) and the discrete one: they equal the bounds
+    KLToClip computes with the same settings, and the settings change them."""
+    if kind == "fast":
+        actor = gaussian_actor(TanhNormal, dict(LIMITS))
+    elif kind == "rebuilt":
+        actor = gaussian_actor(TanhNormal, {"tanh_loc": True})
+    else:
+        actor = categorical_actor()
+    if kind == "categorical" and ({"method", "delta_side"} & set(options)):
+        pytest.skip("the Gaussian methods and delta_side have no discrete counterpart")
+    td = batch(actor)
+    auto = kind == "categorical" or {"delta_side", "clip_epsilon"} & set(options)
+    delta = "auto" if auto else 0.02
+    if "truncate" in options:  # a trust region narrow enough that truncation acts
+        delta = 0.002
+    loss = TRGClipPPOLoss(actor, critic(), delta=delta, **options)
+    expected = KLToClip(actor, delta=delta, **options)(td.clone())
+    default = KLToClip(actor, delta=delta)(td.clone())
+    bare = td.exclude("clip_log_low", "clip_log_high")
+    from torchrl_trgppo.bounds import stored_gaussian_params
+
+    params = stored_gaussian_params(loss.actor_network, bare)
+    assert (params is not None) == (kind == "fast")
+    old_dist = None if params is not None else trg_old(loss, bare)
+    own = loss._bounds(bare, old_dist, params, bare.keys(True))
+    for key, from_loss in zip(("clip_log_low", "clip_log_high"), own):
+        torch.testing.assert_close(from_loss, expected[key])
+    if options:  # the setting matters here, so a loss that dropped it would differ
+        keys = ("clip_log_low", "clip_log_high")
+        assert not all(torch.equal(expected[k], default[k]) for k in keys)
+
+
+def test_loss_arguments_reach_clip_ppo_loss():
+    """clip_epsilon and TorchRL's legacy actor=/critic= keywords reach ClipPPOLoss; outside
+    forward _clip_bounds is PPO's range; bad settings and a missing actor stop, by name,
+    at construction."""
+    actor, value = gaussian_actor(), critic()
+    loss = TRGClipPPOLoss(actor, value, clip_epsilon=0.1)
+    assert float(loss.clip_epsilon) == pytest.approx(0.1)
+    low, high = loss._clip_bounds
+    assert float(low) == pytest.approx(math.log(0.9)) and float(high) == pytest.approx(
+        math.log(1.1)
+    )
+    td = batch(actor)
+    aliased = TRGClipPPOLoss(actor=actor, critic=value, clip_epsilon=0.1)
+    torch.testing.assert_close(aliased(td.clone())["loss_critic"], loss(td.clone())["loss_critic"])
+    with pytest.raises(TypeError, match="needs actor_network"):
+        TRGClipPPOLoss(critic_network=value)
+    with pytest.raises(ValueError, match="delta_side"):
+        TRGClipPPOLoss(actor, value, delta_side="middle")
+    with pytest.raises(ValueError, match="seed_dims"):
+        TRGClipPPOLoss(actor, value, seed_dims=-1)
+
+
+@pytest.mark.parametrize("kind", ["fast", "rebuilt", "categorical"])
+def test_validate_false_skips_the_checks(kind):
+    """validate=True stops on a NaN in the batch on each of the loss's paths;
+    validate=False (the compiled / accelerator setting) does not look."""
+    if kind == "categorical":
+        actor, key = categorical_actor(), "logits"
+    else:
+        actor = gaussian_actor(TanhNormal, {"tanh_loc": kind == "rebuilt"})
+        key = "loc"
+    td = batch(actor)
+    td[key][0] = float("nan")
+    if kind == "categorical":
+        td["action_log_prob"][0] = float("nan")
+    with pytest.raises(ValueError):
+        TRGClipPPOLoss(actor, critic(), delta=0.02)(td.clone())
+    TRGClipPPOLoss(actor, critic(), delta=0.02, validate=False)(td.clone())
+
+
+def test_stored_bounds_of_the_wrong_shape_stop():
+    """Bounds whose shape is not the log-prob's stop with the keys named, even when only
+    one of the two is off."""
+    actor = gaussian_actor()
+    td = KLToClip(actor)(batch(actor))
+    loss = TRGClipPPOLoss(actor, critic())
+    for key in ("clip_log_low", "clip_log_high"):
+        bad = td.clone()
+        bad.batch_size = []
+        bad[key] = bad[key][:-1]
+        with pytest.raises(ValueError, match="shapes"):
+            loss(bad)
+
+
+@pytest.mark.parametrize("as_tensor", [False, True])
+def test_statistics_count_a_range_wider_on_either_side(as_tensor):
+    """clip_wider_fraction counts samples wider than PPO's range on either side, and
+    not those at exactly PPO's range (the truncation's own rounding); the means and
+    extremes are over the last dimension. clip_epsilon as a number (eager) and as
+    ClipPPOLoss's tensor buffer (compiled / accelerator) agree."""
+    from torchrl_trgppo.loss import _statistics
+
+    eps = 0.2
+    lower, upper = math.log1p(-eps), math.log1p(eps)
+    # per row: wider above only, wider below only, exactly PPO's, wider on both sides
+    log_high = torch.tensor([[upper + 0.1, upper, upper, upper + 0.3]] * 2, dtype=torch.float64)
+    log_low = torch.tensor([[lower, lower - 0.2, lower, lower - 0.1]] * 2, dtype=torch.float64)
+    log_high[1, 0] = upper  # the second row has one wider sample fewer
+    kl = torch.rand(2, 4, dtype=torch.float64)
+    clip = torch.tensor(eps, dtype=torch.float64) if as_tensor else eps
+    out = _statistics(log_low, log_high, kl, clip)
+    torch.testing.assert_close(out["clip_wider_fraction"], torch.tensor(5 / 8, dtype=torch.float64))
+    torch.testing.assert_close(out["clip_upper_mean"], log_high.exp().mean(-1))
+    torch.testing.assert_close(out["clip_lower_mean"], log_low.exp().mean(-1))
+    torch.testing.assert_close(out["clip_upper_max"], log_high.exp().amax(-1))
+    torch.testing.assert_close(out["clip_lower_min"], log_low.exp().amin(-1))
+    torch.testing.assert_close(out["kl_max"], kl.amax(-1))
+    torch.testing.assert_close(out["kl_mean"], kl.mean())

@@ -175,12 +175,18 @@ def test_kl_to_clip_and_the_loss_give_each_seed_its_solo_bounds(env_name):
     td["value_target"] = torch.randn(n, b, 1)
     batched = KLToClip(actor, seed_dims=1)(td.clone())
     loss = TRGClipPPOLoss(actor, critic, seed_dims=1, normalize_advantage=True,
-                          normalize_advantage_exclude_dims=(0,), reduction="none")  # fmt: skip
+                          normalize_advantage_exclude_dims=(0,), reduction="none",
+                          log_statistics=True)  # fmt: skip
     out = loss(td.clone())
     for k in range(n):
         alone = KLToClip(actor)(td[k].clone())
         torch.testing.assert_close(batched["clip_log_low"][k], alone["clip_log_low"])
         torch.testing.assert_close(batched["clip_log_high"][k], alone["clip_log_high"])
+    # the bounds the loss computes itself are KLToClip's, and its statistics are per seed
+    high = batched["clip_log_high"]
+    torch.testing.assert_close(out["clip_upper_mean"], high.exp().mean(-1))
+    torch.testing.assert_close(out["clip_upper_max"], high.exp().amax(-1))
+    torch.testing.assert_close(out["clip_lower_min"], batched["clip_log_low"].exp().amin(-1))
     assert out["loss_objective"].shape[:2] == (n, b)
     with pytest.raises(ValueError, match="seed_dims"):
         KLToClip(actor, seed_dims=-1)
