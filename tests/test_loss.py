@@ -764,8 +764,10 @@ def test_loss_arguments_reach_clip_ppo_loss():
     td = batch(actor)
     aliased = TRGClipPPOLoss(actor=actor, critic=value, clip_epsilon=0.1)
     torch.testing.assert_close(aliased(td.clone())["loss_critic"], loss(td.clone())["loss_critic"])
-    with pytest.raises(TypeError, match="needs actor_network"):
+    with pytest.raises(TypeError, match=r"^TRGClipPPOLoss needs actor_network \(or its alias"):
         TRGClipPPOLoss(critic_network=value)
+    with pytest.raises(KeyError, match="TRGClipPPOLoss needs action at 'action'"):
+        TRGClipPPOLoss(actor, value, delta=0.02)(td.exclude("action"))
     with pytest.raises(ValueError, match="delta_side"):
         TRGClipPPOLoss(actor, value, delta_side="middle")
     with pytest.raises(ValueError, match="seed_dims"):
@@ -804,27 +806,29 @@ def test_stored_bounds_of_the_wrong_shape_stop():
             loss(bad)
 
 
-@pytest.mark.parametrize("as_tensor", [False, True])
-def test_statistics_count_a_range_wider_on_either_side(as_tensor):
+@pytest.mark.parametrize("as_tensor,eps", [(False, 0.1), (True, 0.25)])
+def test_statistics_count_a_range_wider_on_either_side(as_tensor, eps):
     """clip_wider_fraction counts samples wider than PPO's range on either side, and
-    not those at exactly PPO's range (the truncation's own rounding); the means and
-    extremes are over the last dimension. clip_epsilon as a number (eager) and as
-    ClipPPOLoss's tensor buffer (compiled / accelerator) agree."""
+    not those at exactly PPO's range as the truncation rounds it in the bounds' dtype
+    (float64 here, where float32 would round eps = 0.1's lower side and 0.25's upper side
+    the other way); the means and extremes are over the last dimension, in the bounds'
+    dtype. clip_epsilon as a number (eager) and as ClipPPOLoss's float32 buffer
+    (compiled / accelerator) agree."""
     from torchrl_trgppo.loss import _statistics
 
-    eps = 0.2
-    lower, upper = math.log1p(-eps), math.log1p(eps)
+    sides = torch.log1p(torch.tensor([-eps, eps], dtype=torch.float64)).tolist()
+    lower, upper = sides
     # per row: wider above only, wider below only, exactly PPO's, wider on both sides
     log_high = torch.tensor([[upper + 0.1, upper, upper, upper + 0.3]] * 2, dtype=torch.float64)
     log_low = torch.tensor([[lower, lower - 0.2, lower, lower - 0.1]] * 2, dtype=torch.float64)
     log_high[1, 0] = upper  # the second row has one wider sample fewer
-    kl = torch.rand(2, 4, dtype=torch.float64)
-    clip = torch.tensor(eps, dtype=torch.float64) if as_tensor else eps
+    kl = torch.rand(2, 4)
+    clip = torch.tensor(eps) if as_tensor else eps
     out = _statistics(log_low, log_high, kl, clip)
     torch.testing.assert_close(out["clip_wider_fraction"], torch.tensor(5 / 8, dtype=torch.float64))
     torch.testing.assert_close(out["clip_upper_mean"], log_high.exp().mean(-1))
     torch.testing.assert_close(out["clip_lower_mean"], log_low.exp().mean(-1))
     torch.testing.assert_close(out["clip_upper_max"], log_high.exp().amax(-1))
     torch.testing.assert_close(out["clip_lower_min"], log_low.exp().amin(-1))
-    torch.testing.assert_close(out["kl_max"], kl.amax(-1))
-    torch.testing.assert_close(out["kl_mean"], kl.mean())
+    torch.testing.assert_close(out["kl_max"], kl.double().amax(-1))
+    torch.testing.assert_close(out["kl_mean"], kl.double().mean())

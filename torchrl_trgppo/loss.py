@@ -166,11 +166,10 @@ class TRGClipPPOLoss(ClipPPOLoss):
         **kwargs,
     ):
         check_trgppo_settings(delta, clip_epsilon, method, delta_side)
-        # TorchRL's legacy aliases, mapped before we look at the actor
+        # TorchRL's legacy alias, mapped before we look at the actor (ClipPPOLoss maps
+        # critic= itself)
         if actor_network is None:
             actor_network = kwargs.pop("actor", None)
-        if critic_network is None:
-            critic_network = kwargs.pop("critic", None)
         if actor_network is None:
             raise TypeError("TRGClipPPOLoss needs actor_network (or its alias actor).")
         reject_composite(actor_network)
