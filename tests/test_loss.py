@@ -832,3 +832,130 @@ def test_statistics_count_a_range_wider_on_either_side(as_tensor, eps):
     torch.testing.assert_close(out["clip_lower_min"], log_low.exp().amin(-1))
     torch.testing.assert_close(out["kl_max"], kl.double().amax(-1))
     torch.testing.assert_close(out["kl_mean"], kl.double().mean())
+
+
+def test_resolve_delta_gives_each_policy_its_rule():
+    """resolve_delta: a number passes through; "auto" is the Gaussian mode-matched rule
+    for the actor's action dimension, method and side, and the discrete per-batch rule
+    (per run with seed_dims), which needs the advantage."""
+    from torchrl_trgppo import discrete_delta_from_epsilon, gaussian_delta_from_epsilon
+    from torchrl_trgppo.bounds import old_distribution, resolve_delta
+
+    actor = gaussian_actor(IndependentNormal)
+    td = batch(actor)
+    dist = old_distribution(actor, td)
+    assert resolve_delta(0.03, dist, 0.2, "exact") == 0.03
+    rules = {"exact": "consistent", "isotropic": "consistent", "reference": "reference"}
+    for method, rule in rules.items():
+        for side in ("upper", "lower"):
+            expected = gaussian_delta_from_epsilon(0.15, ACT, side, rule)
+            got = resolve_delta("auto", dist, 0.15, method, delta_side=side)
+            assert got == pytest.approx(expected, rel=1e-12), (method, side)
+    cat = categorical_actor()
+    td = batch(cat)
+    dist = old_distribution(cat, td)
+    log_prob, adv = td["action_log_prob"], td["advantage"].squeeze(-1)
+    got = resolve_delta("auto", dist, 0.2, "exact", log_prob, adv)
+    torch.testing.assert_close(got, discrete_delta_from_epsilon(log_prob, adv, 0.2))
+    runs = resolve_delta(
+        "auto", dist, 0.2, "exact", log_prob.view(4, -1), adv.view(4, -1), seed_dims=1
+    )
+    assert runs.shape == (4, 1)
+    for k in range(4):
+        one = discrete_delta_from_epsilon(log_prob.view(4, -1)[k], adv.view(4, -1)[k], 0.2)
+        torch.testing.assert_close(runs[k, 0], one)
+    with pytest.raises(KeyError, match="needs the advantage: run the value estimator"):
+        resolve_delta("auto", dist, 0.2, "exact", log_prob)
+
+
+@pytest.mark.parametrize(
+    "kwargs,message",
+    [
+        ({"delta": "big"}, r"^delta must be a positive number or 'auto', got 'big'\.$"),
+        ({"delta": 0.0}, r"^delta must be a positive number or 'auto', got 0\.0\.$"),
+        ({"delta": math.inf}, r"^delta must be a positive number or 'auto', got inf\.$"),
+        ({"delta": True}, r"^delta must be a positive number or 'auto', got True\.$"),
+        ({"delta": [0.1]}, r"^delta must be a positive number or 'auto', got \[0\.1\]\.$"),
+        ({"delta": torch.tensor([1, 2])}, r"^delta must be positive and finite everywhere"),
+        ({"delta": torch.tensor([0.1, 0.0])}, r"^delta must be positive and finite everywhere"),
+        ({"clip_epsilon": (0.1, 0.2)},
+         r"^clip_epsilon must be a single float for TRGPPO, not a tuple\.$"),
+        ({"clip_epsilon": torch.tensor([0.1, 0.2])},
+         r"^clip_epsilon must be a float or a one-element tensor, got shape \(2,\)\.$"),
+        ({"clip_epsilon": 0.0}, r"^clip_epsilon must lie in \(0, 1\), got 0\.0\.$"),
+        ({"clip_epsilon": 1.0}, r"^clip_epsilon must lie in \(0, 1\), got 1\.0\.$"),
+        ({"method": "approx"}, r"^method must be one of"),
+        ({"delta_side": "both"}, r"^delta_side must be one of"),
+    ],
+)  # fmt: skip
+def test_trgppo_settings_are_checked_by_name(kwargs, message):
+    """Each bad setting stops at construction with its own message; the good ones near
+    each limit pass (a tensor delta below 1, a clip_epsilon just inside (0, 1))."""
+    from torchrl_trgppo.bounds import check_trgppo_settings
+
+    settings = {"delta": "auto", "clip_epsilon": 0.2, "method": "exact", "delta_side": "upper"}
+    with pytest.raises(ValueError, match=message):
+        check_trgppo_settings(**{**settings, **kwargs})
+    for good in (
+        {"delta": torch.tensor([0.5, 1e-3])},
+        {"delta": 1e-9},
+        {"delta": 1e9},
+        {"clip_epsilon": torch.tensor(0.999)},
+        {"clip_epsilon": 1e-6},
+    ):
+        check_trgppo_settings(**{**settings, **good})
+
+
+def test_bounds_layer_defaults():
+    """The bounds layer's defaults are the documented ones: the exact method, truncated
+    to PPO's range, no annealing, inputs checked."""
+    from torchrl_trgppo.bounds import (
+        gaussian_sample_log_bounds,
+        old_distribution,
+        trgppo_log_bounds,
+        whiten,
+    )
+    from torchrl_trgppo.kl2clip import truncate_log_bounds
+
+    actor = gaussian_actor(IndependentNormal)
+    td = batch(actor)
+    dist = old_distribution(actor, td)
+    z = whiten(td["action"], td["loc"], td["scale"])
+    log_prob = td["action_log_prob"]
+    expected = truncate_log_bounds(*gaussian_log_bounds(z, 0.005), 0.2)
+    for got in (
+        trgppo_log_bounds(dist, td["action"], log_prob, 0.005, 0.2),
+        gaussian_sample_log_bounds(z, log_prob, 0.005, 0.2),
+    ):
+        for a, b in zip(got, expected):
+            torch.testing.assert_close(a, b.to(log_prob.dtype))
+            assert a.dtype == log_prob.dtype
+    bad = log_prob.clone()
+    bad[3] = float("nan")
+    with pytest.raises(ValueError, match=r"^log_prob \(the stored sample log-probability\)"):
+        gaussian_sample_log_bounds(z, bad, 0.005, 0.2)
+    z_bad = z.clone()
+    z_bad[5, 1] = float("inf")
+    with pytest.raises(ValueError, match=r"^the whitened action \(stored action, loc or scale\)"):
+        gaussian_sample_log_bounds(z_bad, log_prob, 0.005, 0.2)
+    with pytest.raises(ValueError):
+        trgppo_log_bounds(dist, td["action"], bad, 0.005, 0.2)
+
+
+def test_squash_limits():
+    """(mid, half) of a tanh squash, None for (-1, 1), numbers kept as numbers and tensors
+    (one limit a tensor is enough) made float64 on the given device."""
+    from torchrl_trgppo.bounds import squash_limits
+
+    assert squash_limits(-1, 1) is None
+    assert squash_limits(-2, 3) == (0.5, 2.5)
+    assert squash_limits(-1.0, 2.0) == (0.5, 1.5)
+    assert squash_limits(torch.tensor(-1.0), torch.tensor([1.0, 1.0])) is None
+    ones = torch.ones(3)
+    for low, high in ((-ones, 2 * ones), (-2 * ones, ones), (-ones, 2.0), (-2.0, ones)):
+        mid, half = squash_limits(low, high, "cpu")
+        assert mid.dtype == half.dtype == torch.float64
+        torch.testing.assert_close(mid, (torch.as_tensor(high) + low).double() / 2)
+        torch.testing.assert_close(half, (torch.as_tensor(high) - low).double() / 2)
+    mixed = squash_limits(torch.tensor([-1.0, -2.0]), torch.tensor([1.0, 1.0]))
+    torch.testing.assert_close(mixed[0], torch.tensor([0.0, -0.5], dtype=torch.float64))
