@@ -185,6 +185,16 @@ def test_tanh_normal_bounds_equal_the_presquash_gaussian():
     td_n["action_log_prob"] = normal_actor.build_dist_from_params(td_n).log_prob(td_n["action"])
     KLToClip(normal_actor, delta=0.03)(td_n)
     torch.testing.assert_close(td_n["clip_log_high"], td["clip_log_high"], rtol=1e-4, atol=1e-5)
+    # the public helper un-squashes the same way, for TanhNormal and for a plain Gaussian
+    from torchrl_trgppo.bounds import whiten_action
+
+    z_helper = whiten_action(dist, td["action"])
+    assert z_helper.dtype == td["action"].dtype
+    torch.testing.assert_close(z_helper, z.float(), rtol=1e-4, atol=1e-4)
+    z_normal = whiten_action(normal_actor.build_dist_from_params(td_n), td_n["action"])
+    torch.testing.assert_close(
+        z_normal, ((x.float() - td["loc"]) / td["scale"]), rtol=1e-5, atol=1e-5
+    )
 
 
 def test_tanh_normal_at_the_action_limit_is_finite():
