@@ -874,8 +874,24 @@ def test_resolve_delta_gives_each_policy_its_rule():
     for k in range(4):
         one = discrete_delta_from_epsilon(log_prob.view(4, -1)[k], adv.view(4, -1)[k], 0.2)
         torch.testing.assert_close(runs[k, 0], one)
-    with pytest.raises(KeyError, match="needs the advantage: run the value estimator"):
+    message = (
+        "delta='auto' for a categorical policy uses the paper's per-batch rule, which "
+        "needs the advantage: run the value estimator (GAE) before KLToClip, or set a "
+        "numeric delta."
+    )
+    with pytest.raises(KeyError) as info:
         resolve_delta("auto", dist, 0.2, "exact", log_prob)
+    assert info.value.args[0] == message
+    # runs over [seeds, envs, time]: the rule over each run's own samples
+    cube = resolve_delta(
+        "auto", dist, 0.2, "exact", log_prob.view(4, 4, 4), adv.view(4, 4, 4), seed_dims=1
+    )
+    assert cube.shape == (4, 1, 1)
+    torch.testing.assert_close(cube.reshape(4), runs.reshape(4))
+    # the default side is the upper one; a torch Normal of shape B + [d] reads d there
+    normal = torch.distributions.Normal(torch.zeros(B, 5), torch.ones(B, 5))
+    upper = gaussian_delta_from_epsilon(0.2, 5, "upper", "consistent")
+    assert resolve_delta("auto", normal, 0.2, "exact") == pytest.approx(upper, rel=1e-12)
 
 
 @pytest.mark.parametrize(
@@ -950,6 +966,34 @@ def test_bounds_layer_defaults():
         gaussian_sample_log_bounds(z_bad, log_prob, 0.005, 0.2)
     with pytest.raises(ValueError):
         trgppo_log_bounds(dist, td["action"], bad, 0.005, 0.2)
+    # delta="auto": the upper side and the method's rule by default
+    from torchrl_trgppo import gaussian_delta_from_epsilon
+
+    for method, rule in (("exact", "consistent"), ("reference", "reference")):
+        delta = gaussian_delta_from_epsilon(0.2, ACT, "upper", rule)
+        auto = trgppo_log_bounds(dist, td["action"], log_prob, "auto", 0.2, method)
+        given = trgppo_log_bounds(dist, td["action"], log_prob, delta, 0.2, method)
+        for a, b in zip(auto, given):
+            torch.testing.assert_close(a, b)
+    # annealed, the range is truncated after the annealing (the general path)
+    annealed = gaussian_sample_log_bounds(z, log_prob, 0.005, 0.2, anneal_factor=0.5)
+    from torchrl_trgppo.bounds import anneal_log_bounds
+
+    shrunk = truncate_log_bounds(*anneal_log_bounds(*gaussian_log_bounds(z, 0.005), 0.5), 0.2)
+    for a, b in zip(annealed, shrunk):
+        torch.testing.assert_close(a, b.to(log_prob.dtype))
+    # a [runs, samples] discrete batch is one batch unless seed_dims says otherwise
+    cat = categorical_actor()
+    td = batch(cat)
+    cat_dist = old_distribution(cat, td)
+    lp, adv = td["action_log_prob"], td["advantage"].squeeze(-1)
+    pooled = trgppo_log_bounds(cat_dist, td["action"], lp, "auto", 0.2, advantage=adv)
+    folded = trgppo_log_bounds(
+        old_distribution(cat, td.view(4, -1)), td["action"].view(4, -1, N_ACTIONS),
+        lp.view(4, -1), "auto", 0.2, advantage=adv.view(4, -1),
+    )  # fmt: skip
+    for a, b in zip(folded, pooled):
+        torch.testing.assert_close(a.reshape(-1), b)
 
 
 def test_squash_limits():
