@@ -780,8 +780,11 @@ def test_loss_arguments_reach_clip_ppo_loss():
         TRGClipPPOLoss(actor, value, delta=0.02)(td.exclude("action"))
     with pytest.raises(ValueError, match="delta_side"):
         TRGClipPPOLoss(actor, value, delta_side="middle")
-    with pytest.raises(ValueError, match="seed_dims"):
-        TRGClipPPOLoss(actor, value, seed_dims=-1)
+    for bad in (-1, True, 1.5):
+        with pytest.raises(ValueError, match=r"^seed_dims must be a non-negative integer"):
+            TRGClipPPOLoss(actor, value, seed_dims=bad)
+    with pytest.raises(ValueError, match=r"^truncate must be True, False or None, got 'yes'"):
+        TRGClipPPOLoss(actor, value, truncate="yes")
 
 
 @pytest.mark.parametrize("kind", ["fast", "rebuilt", "categorical"])
@@ -958,12 +961,27 @@ def test_bounds_layer_defaults():
             assert a.dtype == log_prob.dtype
     bad = log_prob.clone()
     bad[3] = float("nan")
-    with pytest.raises(ValueError, match=r"^log_prob \(the stored sample log-probability\)"):
+    bad_lp = r"^log_prob \(the stored sample log-probability\) holds NaN or inf\.$"
+    bad_z = r"^the whitened action \(stored action, loc or scale\) holds NaN or inf\.$"
+    with pytest.raises(ValueError, match=bad_lp):
         gaussian_sample_log_bounds(z, bad, 0.005, 0.2)
+    with pytest.raises(ValueError, match=bad_lp):  # a [runs, samples] batch is checked too
+        gaussian_sample_log_bounds(z.view(4, -1, ACT), bad.view(4, -1), 0.005, 0.2)
     z_bad = z.clone()
     z_bad[5, 1] = float("inf")
-    with pytest.raises(ValueError, match=r"^the whitened action \(stored action, loc or scale\)"):
+    with pytest.raises(ValueError, match=bad_z):
         gaussian_sample_log_bounds(z_bad, log_prob, 0.005, 0.2)
+    # a per-dimension log-prob (a Normal not summed over the action) is named
+    with pytest.raises(
+        ValueError,
+        match=r"^the Gaussian bounds have shape \(64,\) but the "
+        r"stored log-prob has shape \(64, 3\): the policy's log-prob must sum",
+    ):
+        gaussian_sample_log_bounds(z, z.clone(), 0.005, 0.2, validate=False)
+    # whitened in float64 from float32 inputs, with no float32 rounding on the way
+    torch.testing.assert_close(
+        z, (td["action"].double() - td["loc"].double()) / td["scale"].double(), rtol=0, atol=0
+    )
     with pytest.raises(ValueError):
         trgppo_log_bounds(dist, td["action"], bad, 0.005, 0.2)
     # delta="auto": the upper side and the method's rule by default

@@ -187,6 +187,8 @@ def test_kl_to_clip_and_the_loss_give_each_seed_its_solo_bounds(env_name):
     torch.testing.assert_close(out["clip_upper_mean"], high.exp().mean(-1))
     torch.testing.assert_close(out["clip_upper_max"], high.exp().amax(-1))
     torch.testing.assert_close(out["clip_lower_min"], batched["clip_log_low"].exp().amin(-1))
+    # the policy has not moved: the per-state KL over [seeds, samples, d] is 0
+    assert out["kl_max"].shape == (n,) and bool((out["kl_max"].abs() < 1e-5).all())
     assert out["loss_objective"].shape[:2] == (n, b)
     with pytest.raises(ValueError, match="seed_dims"):
         KLToClip(actor, seed_dims=-1)
