@@ -978,6 +978,10 @@ def test_bounds_layer_defaults():
         r"stored log-prob has shape \(64, 3\): the policy's log-prob must sum",
     ):
         gaussian_sample_log_bounds(z, z.clone(), 0.005, 0.2, validate=False)
+    # un-squashed in float64 (atanh of a float32 action near the limit loses digits)
+    y = torch.tensor([[0.999999, -0.3, 0.5]])
+    squashed = whiten(y, torch.zeros(1, 3), torch.ones(1, 3), squash=True)
+    torch.testing.assert_close(squashed, torch.atanh(y.double()), rtol=1e-12, atol=0)
     # whitened in float64 from float32 inputs, with no float32 rounding on the way
     torch.testing.assert_close(
         z, (td["action"].double() - td["loc"].double()) / td["scale"].double(), rtol=0, atol=0
