@@ -253,7 +253,22 @@ def test_the_kl_penalty_adapts_one_beta_per_seed():
     td["loc"][0] += 1.0  # seed 0's old policy far from its current one; seed 1's the same
     td["advantage"] = torch.randn(2, 32, 1)
     td["value_target"] = torch.randn(2, 32, 1)
-    loss = _SeedKLPENPPOLoss(actor, critic, num_seeds=2, dtarg=0.01, beta=1.0,
-                             reduction="none", normalize_advantage_exclude_dims=(0,))  # fmt: skip
+    kw = dict(num_seeds=2, dtarg=0.01, beta=1.0, reduction="none",
+              normalize_advantage_exclude_dims=(0,))  # fmt: skip
+    loss = _SeedKLPENPPOLoss(actor, critic, beta_update="minibatch", **kw)
     loss(td)
     assert loss.beta.flatten().tolist() == [2.0, 0.5]  # TorchRL's increment and decrement
+    loss.adapt_beta(torch.tensor([1.0, 1.0]))  # stepped already, after the minibatch
+    assert loss.beta.flatten().tolist() == [2.0, 0.5]
+    # Schulman et al.'s rule: beta stays through the minibatches, steps per iteration
+    loss = _SeedKLPENPPOLoss(actor, critic, **kw)
+    assert loss.beta_update == "iteration"
+    loss(td)
+    loss(td)
+    assert loss.beta.flatten().tolist() == [1.0, 1.0]
+    loss.adapt_beta(torch.tensor([0.0151, 0.0066], dtype=torch.float64))
+    assert loss.beta.flatten().tolist() == [2.0, 0.5]
+    loss.adapt_beta(torch.tensor([0.0149, 0.0067]))  # inside [dtarg / 1.5, 1.5 dtarg]
+    assert loss.beta.flatten().tolist() == [2.0, 0.5]
+    with pytest.raises(ValueError, match="beta_update"):
+        _SeedKLPENPPOLoss(actor, critic, beta_update="epoch", **kw)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 import os
 import re
 import signal
@@ -92,6 +93,44 @@ def test_a_few_iterations_end_to_end(tmp_path, env, algo):
         assert (tmp_path / name).is_file()
     state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert state["frames"] == 768 and state["iteration"] == 3
+
+
+def test_resume_goes_on_with_the_metrics_files_own_columns(tmp_path):
+    # a run begun by an older app, whose metrics.csv lacks a column this one writes
+    common = ["env=hopper", "total_frames=768", "checkpoint_every=256", *SMALL]
+    Trainer(cfg_for(*common, "stop_at_frames=512"), tmp_path).run(progress=False)
+    path = tmp_path / "metrics.csv"
+    old = [{k: v for k, v in r.items() if k != "kl_beta"} for r in rows(path)]
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(old[0]))
+        writer.writeheader()
+        writer.writerows(old)
+    Trainer(cfg_for(*common, "resume=true"), tmp_path).run(progress=False)
+    with path.open(newline="") as f:
+        table = list(csv.reader(f))
+    assert table[0] == list(old[0]) and len(table) == 4
+    assert {len(r) for r in table} == {len(table[0])}
+
+
+def test_the_kl_penalty_adapts_beta_once_per_iteration(tmp_path):
+    # Schulman et al.'s rule: every minibatch of an iteration penalised with one beta,
+    # halved or doubled after the update from its mean KL; TorchRL's per-minibatch rule
+    # (beta_update=minibatch) moves it by 2^(minibatches) within one iteration
+    common = ["env=hopper", "algo=ppo_penalty", "total_frames=1280", *SMALL]
+    Trainer(cfg_for(*common), tmp_path / "it").run(progress=False)
+    table = rows(tmp_path / "it" / "metrics.csv")
+    betas = [float(r["kl_beta"]) for r in table]
+    assert betas[0] == 1.0
+    for r, before, after in zip(table, betas, betas[1:]):
+        kl = float(r["kl_mean"])
+        want = 2.0 if kl > 0.015 else 0.5 if kl < 0.01 / 1.5 else 1.0
+        assert after == before * want, (r["iteration"], kl)
+    Trainer(cfg_for(*common, "algo.beta_update=minibatch"), tmp_path / "mb").run(progress=False)
+    per_minibatch = [float(r["kl_beta"]) for r in rows(tmp_path / "mb" / "metrics.csv")]
+    for k, b in enumerate(per_minibatch, start=1):  # 256 / 64 x 2 epochs: 8 steps each
+        assert math.log2(b).is_integer() and abs(math.log2(b)) <= 8 * k
+    assert per_minibatch[0] < 1.0  # the first minibatch's KL is 0: halved at once
+    assert per_minibatch != betas
 
 
 @pytest.mark.parametrize("kind", ["torchrl", "multisync"])
@@ -251,6 +290,10 @@ def test_sigkill_and_resume_lose_at_most_one_interval(tmp_path):
         (["total_frames=lots"], "total_frames"),
         (["resume=maybe"], "resume"),
         (["env.id=Hopper-v99"], "Hopper-v5"),
+        (["algo=ppo_penalty", "algo.beta_update=epoch"], "algo.beta_update"),
+        (["algo=ppo_penalty", "algo.dtarg=0"], "algo.dtarg"),
+        (["algo=ppo_penalty", "algo.beta=-1"], "algo.beta"),
+        (["algo=ppo_penalty", "algo.beta=true"], "algo.beta"),
     ],
 )
 def test_bad_configuration_names_the_setting(tmp_path, overrides, setting):

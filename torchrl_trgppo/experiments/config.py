@@ -16,6 +16,7 @@ from torchrl_trgppo.experiments.checkpoint import load_checkpoint
 from torchrl_trgppo.kl2clip import DELTA_SIDES, GAUSSIAN_METHODS
 
 __all__ = [
+    "BETA_UPDATES",
     "CHECKPOINT",
     "CHECKPOINT_VERSION",
     "ConfigError",
@@ -30,6 +31,9 @@ __all__ = [
 CHECKPOINT = "checkpoint.pt"
 CHECKPOINT_VERSION = 3  # 2: records the run's configuration; 3: seed-stacked networks
 ALGO_LOSSES = ("trgppo", "ppo", "kl_penalty")
+# when the KL penalty's beta is adapted: Schulman et al.'s once per iteration, or TorchRL's
+# KLPENPPOLoss after every minibatch
+BETA_UPDATES = ("iteration", "minibatch")
 COLLECTORS = ("fast", "torchrl", "multisync")
 ADVANTAGE_NORMALIZATIONS = ("minibatch", "batch")
 DISCRETE_VARIANTS = ("text", "released_atari")
@@ -173,6 +177,14 @@ def validate_config(cfg, run_dir: Path) -> None:
         raise ConfigError(f"algo.loss must be one of {ALGO_LOSSES}, got {algo.loss!r}.")
     if not 0 < float(algo.clip_epsilon) < 1:
         raise ConfigError(f"algo.clip_epsilon must lie in (0, 1), got {algo.clip_epsilon}.")
+    if algo.loss == "kl_penalty":
+        for name in ("dtarg", "beta"):
+            v = algo.get(name, None)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < math.inf:
+                raise ConfigError(f"algo.{name} must be a positive number, got {v!r}.")
+        update = algo.get("beta_update", "iteration")
+        if update not in BETA_UPDATES:
+            raise ConfigError(f"algo.beta_update must be one of {BETA_UPDATES}, got {update!r}.")
     if algo.loss == "trgppo":
         delta = algo.delta
         if not (delta == "auto" or (isinstance(delta, (int, float)) and 0 < delta < math.inf)):

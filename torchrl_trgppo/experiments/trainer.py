@@ -36,6 +36,7 @@ from torchrl_trgppo.bounds import old_distribution
 from torchrl_trgppo.experiments.checkpoint import save_checkpoint
 from torchrl_trgppo.experiments.collector import GymCollector, TorchRLCollector
 from torchrl_trgppo.experiments.config import (
+    BETA_UPDATES,
     CHECKPOINT,
     CHECKPOINT_VERSION,
     ConfigError,
@@ -74,6 +75,7 @@ METRIC_FIELDS = [
     "clip_lower_min",
     "clip_wider_fraction",
     "clip_fraction",
+    "kl_beta",
     "loss_objective",
     "loss_critic",
     "loss_entropy",
@@ -145,31 +147,53 @@ class _SeedTRGClipPPOLoss(_PerSeedClipFraction, TRGClipPPOLoss):
 
 
 class _SeedKLPENPPOLoss(KLPENPPOLoss):
-    """``KLPENPPOLoss`` with one adaptive beta per seed.
+    """``KLPENPPOLoss`` with one adaptive beta per seed, adapted when Schulman et al. adapt it.
 
-    TorchRL's loss adapts one scalar beta from the minibatch's mean KL; here beta is
-    ``[N, 1, 1]`` (it scales each seed's ``[N, batch, 1]`` KL) and after the parent's
-    forward, which penalised with the betas before the step, each seed's beta takes the
-    step its own mean KL asks for (the parent's pooled step is discarded).
+    beta is ``[N, 1, 1]`` (it scales each seed's ``[N, batch, 1]`` KL). PPO's adaptive KL
+    penalty (Schulman et al. 2017, Sec. 4; the TRGPPO authors' ``ppo2.py:647-652``) halves
+    or doubles beta once per iteration, from the mean KL of the whole update:
+    ``beta_update="iteration"``, where the trainer calls :meth:`adapt_beta` after the
+    update and every minibatch of the iteration is penalised with the same beta.
+    TorchRL's ``KLPENPPOLoss`` instead steps beta after every minibatch, from that
+    minibatch's KL (``beta_update="minibatch"``, kept to reproduce it): at 32 minibatches x
+    10 epochs per iteration beta then swings by 30 orders of magnitude within one iteration
+    (measured on Hopper-v5, protocol=paper) and, on Reacher-v5, underflows to exactly 0 in
+    float32 within two iterations, where doubling can never raise it again: the run goes
+    on as an unpenalised policy gradient and diverges.
     """
 
-    def __init__(self, *args, num_seeds: int, **kwargs):
+    def __init__(self, *args, num_seeds: int, beta_update: str = "iteration", **kwargs):
         super().__init__(*args, **kwargs)
+        if beta_update not in BETA_UPDATES:
+            raise ValueError(f"beta_update must be one of {BETA_UPDATES}, got {beta_update!r}.")
+        self.beta_update = beta_update
         self.beta.data = torch.full((num_seeds, 1, 1), float(self.beta))
 
-    def forward(self, tensordict):
-        beta = self.beta.detach().clone()
-        out = super().forward(tensordict)
-        kl = out.get("kl")
-        mean_kl = kl.reshape(kl.shape[0], -1).mean(-1).reshape(beta.shape)
+    def _step(self, beta: torch.Tensor, mean_kl: torch.Tensor) -> torch.Tensor:
         one = torch.ones_like(beta)
-        step = torch.where(
+        mean_kl = mean_kl.reshape(beta.shape)
+        return beta * torch.where(
             mean_kl > self.dtarg * 1.5,
             one * self.increment,
             torch.where(mean_kl < self.dtarg / 1.5, one * self.decrement, one),
         )
-        self.beta.data.copy_(beta * step)
+
+    def forward(self, tensordict):
+        beta = self.beta.detach().clone()
+        out = super().forward(tensordict)  # penalises with beta, then steps it (pooled)
+        if self.beta_update == "iteration":
+            self.beta.data.copy_(beta)  # the parent's minibatch step undone
+        else:
+            kl = out.get("kl")
+            self.beta.data.copy_(self._step(beta, kl.reshape(kl.shape[0], -1).mean(-1)))
         return out
+
+    @torch.no_grad()
+    def adapt_beta(self, mean_kl: torch.Tensor) -> None:
+        """Each seed's beta step from its mean KL(old || new) over the iteration's batch
+        after the update, ``[N]``; a no-op under ``beta_update="minibatch"``."""
+        if self.beta_update == "iteration":
+            self.beta.data.copy_(self._step(self.beta, mean_kl.to(self.beta)))
 
 
 def clip_grad_norm_per_seed_(params: list[torch.Tensor], max_norm: float) -> torch.Tensor:
@@ -308,6 +332,7 @@ class Trainer:
                 num_seeds=n,
                 dtarg=float(algo.dtarg),
                 beta=float(algo.beta),
+                beta_update=str(algo.get("beta_update", "iteration")),
                 **common,
             )
         else:
@@ -580,8 +605,12 @@ class Trainer:
         for d in self.seed_dirs:
             path = d / "metrics.csv"
             new_file = not path.exists() or self.iteration == 0
+            fields = METRIC_FIELDS
+            if not new_file:  # go on with the file's own columns (an older app's: fewer)
+                with path.open(newline="") as old:
+                    fields = next(csv.reader(old), None) or METRIC_FIELDS
             f = path.open("w" if new_file else "a", newline="")
-            writer = csv.DictWriter(f, fieldnames=METRIC_FIELDS)
+            writer = csv.DictWriter(f, fieldnames=fields, restval=math.nan, extrasaction="ignore")
             if new_file:
                 writer.writeheader()
             writers.append((f, writer))
@@ -616,6 +645,9 @@ class Trainer:
                 losses = self.update(data)  # update
                 t3 = time.perf_counter()
                 stats = self.policy_stats(data, old_dist)
+                if isinstance(self.loss, _SeedKLPENPPOLoss):
+                    stats["kl_beta"] = self.loss.beta.reshape(-1).clone()  # penalised with
+                    self.loss.adapt_beta(stats["kl_mean"])
                 self.frames += self.frames_per_batch
                 self.iteration += 1
                 eval_returns = [math.nan] * self.num_seeds  # evaluate
