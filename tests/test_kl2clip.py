@@ -118,6 +118,73 @@ def test_discrete_limits():
     assert torch.isfinite(log_low).all() and log_high.item() == 0.0
 
 
+def test_bernoulli_kl_at_the_ends_of_p():
+    # the 0 log 0 terms by continuity: KL(Bern(0) || Bern(q)) = -log(1-q), KL(Bern(1) ||
+    # Bern(q)) = -log q
+    q = torch.tensor([0.5, 0.9], dtype=torch.float64)
+    at_0 = bernoulli_kl(torch.full((2,), -math.inf, dtype=torch.float64), q.log())
+    torch.testing.assert_close(at_0, -torch.log1p(-q), rtol=1e-14, atol=0)
+    at_1 = bernoulli_kl(torch.zeros(2, dtype=torch.float64), q.log())
+    torch.testing.assert_close(at_1, -q.log(), rtol=1e-14, atol=0)
+
+
+def test_discrete_bounds_below_the_smallest_float():
+    # p = e^lp underflows below lp = -708 (a float32 log_softmax gets there): the upper
+    # bound log(1 - e^-delta) - lp still grows with -lp, the lower stays monotone in p
+    delta = 0.02
+    lp = torch.tensor([-1000.0, -800.0, -700.0, -600.0], dtype=torch.float64)
+    log_low, log_high = discrete_log_bounds(lp, delta)
+    want = math.log(-math.expm1(-delta)) - lp
+    torch.testing.assert_close(log_high, want, rtol=1e-13, atol=0)
+    assert torch.isfinite(log_low).all() and (log_low.diff() >= 0).all()
+    assert log_low[0] < -1e305
+    lo32, hi32 = discrete_log_bounds(lp.float(), delta)
+    assert (lo32 == torch.finfo(torch.float32).min).all()  # finite: clamped, not -inf
+    torch.testing.assert_close(hi32, want.float())
+
+
+def test_discrete_log_prob_checks_at_their_limits():
+    tol = kl2clip._LOG_PROB_TOL
+    discrete_log_bounds(torch.tensor([tol], dtype=torch.float64), 0.1)  # rounding: accepted
+    with pytest.raises(ValueError, match=r"log_prob must be a log-probability \(<= 0\)"):
+        discrete_log_bounds(torch.tensor([tol * 1.01], dtype=torch.float64), 0.1)
+    with pytest.raises(ValueError, match=r"^log_prob holds NaN or infinite entries"):
+        discrete_log_bounds(torch.tensor([-0.1, math.nan]), 0.1)
+
+
+def test_discrete_delta_rule_at_its_edges():
+    eps = 0.2
+    with pytest.raises(ValueError, match=r"^advantage must have one entry per log_prob; got 2"):
+        discrete_delta_from_epsilon(torch.zeros(3), torch.zeros(2), eps)
+    # an advantage of exactly 0 is neither side: the likeliest sample is left out of p+
+    lp = torch.tensor([0.7, 0.5], dtype=torch.float64).log()
+    got = discrete_delta_from_epsilon(lp, torch.tensor([0.0, 1.0]), eps)
+    assert float(got) == pytest.approx(float(bernoulli_kl(lp[1], lp[1] + math.log1p(eps))))
+    # p (1+eps) = 1 exactly cannot reach PPO's upper ratio: no usable sample, delta 0
+    edge = torch.tensor([-math.log1p(eps)], dtype=torch.float64)
+    assert float(edge + math.log1p(eps)) == 0.0
+    assert float(discrete_delta_from_epsilon(edge, torch.ones(1), eps)) == 0.0
+    # a log-prob just above 0 by rounding is p = 1: g(1, 1 - eps) = -log(1 - eps)
+    got = discrete_delta_from_epsilon(torch.tensor([1e-7]), -torch.ones(1), eps)
+    assert float(got) == pytest.approx(-math.log1p(-eps), rel=1e-6)
+    # float32 in: computed in float64, returned rounded to float32
+    torch.manual_seed(0)
+    lp = torch.rand(64, 32).clamp(1e-6, 1).log()
+    adv = torch.randn(64, 32)
+    d32 = discrete_delta_from_epsilon(lp, adv, eps, dim=-1)
+    d64 = discrete_delta_from_epsilon(lp.double(), adv.double(), eps, dim=-1)
+    assert d32.dtype == torch.float32 and d32.shape == (64, 1)  # dim kept, size 1
+    assert torch.equal(d32, d64.float())
+    # a tensor epsilon (a schedule's float32 buffer) is taken to float64 before its logs
+    e = torch.tensor(eps)
+    torch.testing.assert_close(
+        discrete_delta_from_epsilon(lp.double(), adv.double(), e, dim=-1),
+        discrete_delta_from_epsilon(lp.double(), adv.double(), float(e), dim=-1),
+        rtol=1e-12,
+        atol=0,
+    )
+
+
 def test_discrete_shape_dtype_broadcast():
     lp = torch.rand(4, 3, 2).clamp_min(1e-3).log()
     delta = torch.tensor([0.01, 0.02])

@@ -78,7 +78,7 @@ _MIN_DELTA_FLOAT32 = 1e-6
 _LOG_PROB_TOL = 1e-5
 
 
-def _compute_dtype(dtype: torch.dtype, device: torch.device) -> torch.dtype:
+def _compute_dtype(device: torch.device) -> torch.dtype:
     # The KL residual cancels to ~delta out of terms ~sqrt(delta): float32 would lose
     # three digits at delta = 1e-4, half precision all of them. Work in float64 (a batch
     # is a few thousand scalars) except where the backend has none; return in kind.
@@ -254,28 +254,30 @@ def discrete_log_bounds(
             f"{log_prob.max().item():.3g}."
         )
     out_dtype = log_prob.dtype
-    dtype = _compute_dtype(out_dtype, log_prob.device)
+    dtype = _compute_dtype(log_prob.device)
     lp = log_prob.to(dtype)
     delta_t = _check_delta(delta, lp, validate)
     lp, delta_t = torch.broadcast_tensors(lp, delta_t)
     delta_t, factor = _small_delta(delta_t)
-    # p below `tiny` cannot be represented; its lower bound is far beyond any ratio anyway
-    log_tiny = math.log(torch.finfo(dtype).tiny)
-    lp = lp.clamp(min=log_tiny, max=0.0)
+    lp = lp.clamp(max=0.0)
     log1m_p = torch.log(-torch.expm1(lp))  # -inf at p = 1
 
     # lower root: q = p e^y. Upper root by the symmetry KL(p||q) = KL(1-p||1-q):
     # 1-q = (1-p) e^y' is the lower root for 1-p. Both sides run as one stacked batch.
     at_one = torch.isneginf(log1m_p)
     safe_log1m_p = torch.where(at_one, torch.zeros_like(lp), log1m_p)
+    # p below `tiny` (lp < -708; a float32 log_softmax reaches it) is solved at `tiny` on
+    # the lower side, whose bound -delta/p is then beyond any ratio, but not on the upper
+    # side, whose bound log(1 - (1-p) e^y) - lp grows with -lp without limit
+    lp_low = lp.clamp_min(math.log(torch.finfo(dtype).tiny))
     y_low, y_up = _bernoulli_lower_root(
-        torch.stack([lp, safe_log1m_p]), torch.stack([log1m_p, lp]), delta_t
+        torch.stack([lp_low, safe_log1m_p]), torch.stack([log1m_p, lp]), delta_t
     )
     log_high = torch.log(-torch.expm1(log1m_p + y_up)) - lp
     log_high = torch.where(at_one, torch.zeros_like(lp), log_high.clamp_min(0.0))
 
     finfo = torch.finfo(out_dtype)
-    log_low = (factor * y_low).clamp(min=finfo.min, max=0.0)
+    log_low = (factor * y_low).clamp(min=finfo.min)  # y_low < 0 by construction
     return log_low.to(out_dtype), (factor * log_high).clamp(max=finfo.max).to(out_dtype)
 
 
@@ -324,7 +326,7 @@ def discrete_delta_from_epsilon(
             f"advantage must have one entry per log_prob; got {advantage.numel()} and "
             f"{log_prob.numel()}."
         )
-    dtype = _compute_dtype(log_prob.dtype, log_prob.device)
+    dtype = _compute_dtype(log_prob.device)
     if dim is None:
         lp = log_prob.reshape(-1).to(dtype).clamp(max=0.0)
         adv = advantage.reshape(-1).to(device=lp.device)
@@ -348,7 +350,8 @@ def discrete_delta_from_epsilon(
         bernoulli_kl(lp_minus.clamp_min(-1e30), lp_minus.clamp_min(-1e30) + log_down),
         torch.zeros_like(lp_minus),
     )
-    delta = torch.maximum(kl_up, kl_down).nan_to_num(0.0).clamp_min(0.0)
+    # finite: the -1e30 floor keeps p = 0 out of 0 * inf, the strict `< 0` above q = 1
+    delta = torch.maximum(kl_up, kl_down).clamp_min(0.0)
     # a NaN log-prob or advantage anywhere in a batch makes its delta NaN, which the bound
     # functions reject by name (validate=True), instead of being left out of p+ / p-
     bad = (torch.isnan(lp) | torch.isnan(adv)).any(**reduce)
@@ -692,7 +695,7 @@ def _gaussian_log_ratio(
         )
     if method not in GAUSSIAN_METHODS:
         raise ValueError(f"method must be one of {GAUSSIAN_METHODS}, got {method!r}.")
-    dtype = _compute_dtype(z.dtype, z.device)
+    dtype = _compute_dtype(z.device)
     zc = z.to(dtype).clamp(-_MAX_ABS_Z, _MAX_ABS_Z)
     delta_t = _check_delta(delta, zc, validate)
     d = zc.shape[-1]
@@ -802,7 +805,7 @@ def gaussian_delta_from_epsilon(
         raise ValueError(f"rule must be one of {DELTA_RULES}, got {rule!r}.")
     d = action_dim
     if isinstance(clip_epsilon, torch.Tensor):
-        dtype = _compute_dtype(clip_epsilon.dtype, clip_epsilon.device)
+        dtype = _compute_dtype(clip_epsilon.device)
         log_up, log_down = _log_epsilon_sides(clip_epsilon, dtype, clip_epsilon.device)
         log_r, expm1 = (log_up if side == "upper" else log_down), torch.expm1
     else:
