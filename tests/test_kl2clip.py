@@ -746,6 +746,181 @@ def test_the_newton_steps_never_leave_the_family_domain(method):
         assert (low < 0).all() and (high > 0).all()
 
 
+class _CountOps(TorchDispatchMode):
+    def __init__(self):
+        super().__init__()
+        self.ops = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.ops += 1
+        return func(*args, **(kwargs or {}))
+
+
+def test_delta_max_reaches_the_solver():
+    # the public function passes delta_max on: fewer Newton steps, the same bounds
+    z = _hard_z(6, seed=3)
+    delta = torch.tensor(0.0054, dtype=torch.float64)
+    counts = []
+    for delta_max in (None, 0.01):
+        with _CountOps() as mode:
+            gaussian_log_bounds(z, delta, delta_max=delta_max, validate=False)
+        counts.append(mode.ops)
+    assert counts[1] < counts[0]
+
+
+def test_too_big_delta_says_per_dimension_only_for_the_reductions():
+    z = torch.zeros(4, 2, dtype=torch.float64)
+    big = kl2clip._MAX_GAUSSIAN_DELTA
+    start = rf"^delta must be at most {big} for the Gaussian bounds, got"
+    with pytest.raises(ValueError, match=start + " 15.0: "):
+        gaussian_log_bounds(z, big * 1.5)
+    with pytest.raises(ValueError, match=start + r" tensor\(15\."):
+        gaussian_log_bounds(z, torch.tensor(big * 1.5, dtype=torch.float64))
+    with pytest.raises(
+        ValueError,
+        match=rf"^delta per action dimension \(delta / d\) must be at most {big} for the",
+    ):
+        gaussian_log_bounds(z, big * 2.5, "isotropic")
+
+
+def test_discrete_bounds_below_the_solver_floor_are_scaled():
+    # below _MIN_DELTA the bounds are solved at it and scaled by sqrt(delta / floor): right
+    # to O(sqrt(floor)) relative; a float32 floor (1e-6) there would be off by 1e-3
+    delta = 1e-11
+    p = torch.tensor([0.3, 0.9], dtype=torch.float64)
+    log_low, log_high = discrete_log_bounds(p.log(), delta)
+    for k in range(2):
+        pk = float(p[k])
+        lp = torch.tensor(math.log(pk), dtype=torch.float64)
+
+        def g(x, lp=lp):
+            return float(bernoulli_kl(lp, lp + math.log(x))) - delta
+
+        lo = optimize.brentq(g, 1 - 1e-3, 1 - 1e-12, xtol=1e-300, rtol=1e-15)
+        hi = optimize.brentq(g, 1 + 1e-12, 1 + 1e-3, xtol=1e-300, rtol=1e-15)
+        assert _rel(float(log_low[k]), math.log(lo)) < 1e-4
+        assert _rel(float(log_high[k]), math.log(hi)) < 1e-4
+
+
+def test_gaussian_family_kl_keeps_the_batch_shape():
+    tau = torch.full((2, 3), 0.1, dtype=torch.float64)
+    z = torch.randn(2, 3, 4, dtype=torch.float64)
+    kl = gaussian_family_kl(tau, z)
+    assert kl.shape == (2, 3)
+    torch.testing.assert_close(kl[1, 2], gaussian_family_kl(tau[1, 2:], z[1, 2:])[0])
+
+
+def test_a_tensor_epsilon_gives_the_number_s_results():
+    # a schedule's float32 buffer: its value taken to float64 before the logarithms, each
+    # side its own, as the same number would give
+    e = torch.tensor(0.2)
+    for side in ("upper", "lower"):
+        for rule in ("consistent", "reference"):
+            got = gaussian_delta_from_epsilon(e, 3, side=side, rule=rule)
+            want = gaussian_delta_from_epsilon(float(e), 3, side=side, rule=rule)
+            assert got.dtype == torch.float64
+            assert float(got) == pytest.approx(want, rel=1e-13)
+    low = torch.full((3,), -0.01, dtype=torch.float64)
+    for eps in (e, float(e), 0.2):
+        lo, hi = truncate_log_bounds(low, -low, eps)
+        e64 = torch.tensor(float(eps), dtype=torch.float64)  # as float64 rounds it
+        assert (lo == torch.log1p(-e64)).all() and (hi == torch.log1p(e64)).all()
+    with pytest.raises(ValueError, match=r"^action_dim must be a positive integer, got True"):
+        gaussian_delta_from_epsilon(0.2, True)
+    with pytest.raises(ValueError, match=r"^rule must be one of"):
+        gaussian_delta_from_epsilon(0.2, 3, rule="released")
+
+
+def test_gaussian_input_checks_at_their_limits():
+    with pytest.raises(ValueError, match=r"^z holds NaN or infinite entries"):
+        gaussian_log_bounds(torch.tensor([[math.nan, 0.0]]), 0.1)
+    # one sample without a batch dimension, and empty batches in any position
+    low, high = gaussian_log_bounds(torch.tensor([1.0, -2.0], dtype=torch.float64), 0.05)
+    want = gaussian_log_bounds(torch.tensor([[1.0, -2.0]], dtype=torch.float64), 0.05)
+    assert low.shape == () and float(high) == float(want[1][0])
+    for shape in ((0, 3), (2, 0, 3)):
+        low, high = gaussian_log_bounds(torch.zeros(shape), 0.05)
+        assert low.shape == shape[:-1] and high.shape == shape[:-1]
+    # whitened distances beyond _MAX_ABS_Z count as it, on either side
+    far = kl2clip._MAX_ABS_Z
+    z = torch.tensor([[1e12, 1.0], [-1e12, 1.0], [far, 1.0]], dtype=torch.float64)
+    low, high = gaussian_log_bounds(z, 0.05)
+    assert torch.isfinite(low).all() and torch.isfinite(high).all()
+    assert (low == low[2]).all() and (high == high[2]).all()
+
+
+@pytest.mark.parametrize("method", ["exact", "isotropic", "reference"])
+def test_gaussian_bounds_of_any_batch_layout_and_delta_shape(method):
+    torch.manual_seed(0)
+    z = torch.randn(2, 3, 4, dtype=torch.float64)
+    flat = z.reshape(6, 4)
+    for delta in (0.02, 1e-12):  # 1e-12: below the solver's floor, scaled
+        got = gaussian_log_bounds(z, delta, method)
+        for a, b in zip(got, gaussian_log_bounds(flat, delta, method)):
+            assert a.shape == (2, 3)
+            torch.testing.assert_close(a.reshape(6), b, rtol=1e-12, atol=0)
+    # a delta per sample, and one that broadcasts the batch
+    deltas = torch.linspace(0.001, 0.03, 6, dtype=torch.float64)
+    got = gaussian_log_bounds(flat, deltas, method)
+    for k in range(6):
+        one = gaussian_log_bounds(flat[k : k + 1], float(deltas[k]), method)
+        torch.testing.assert_close(got[1][k : k + 1], one[1], rtol=1e-9, atol=0)
+        torch.testing.assert_close(got[0][k : k + 1], one[0], rtol=1e-9, atol=0)
+    wide = gaussian_log_bounds(flat[:1], deltas, method)
+    assert wide[0].shape == (6,)
+    torch.testing.assert_close(
+        wide[1], gaussian_log_bounds(flat[:1].expand(6, 4), deltas, method)[1]
+    )
+
+
+def test_reference_method_refuses_a_delta_beyond_its_limit():
+    top = kl2clip._REFERENCE_MAX_DELTA_PER_DIM
+    z = torch.randn(5, 2, dtype=torch.float64)
+    gaussian_log_bounds(z, top * 2, "reference")  # exactly at the limit, per dimension
+    gaussian_log_bounds(z, torch.tensor(top * 2, dtype=torch.float64), "reference")
+    gaussian_log_bounds(z, 0.3, "reference")  # 0.15 per dimension
+    msg = rf"^delta / action_dim must be at most {top} for method='reference' \(got delta"
+    for delta in (top * 2.02, torch.tensor([0.01, top * 2.02], dtype=torch.float64)):
+        with pytest.raises(ValueError, match=msg):
+            gaussian_log_bounds(z[:2], delta, "reference")
+    gaussian_log_bounds(z, top * 2.02, "exact")  # the limit is the reference method's only
+    with _NoHostSync():  # unchecked without validation, and never read on the host
+        gaussian_log_bounds(z, torch.tensor(0.02, dtype=torch.float64), "reference", validate=False)
+
+
+def test_the_solver_gets_the_steps_and_host_delta_it_should(monkeypatch):
+    # white-box: the speed paths (steps from the table, the pole cap from a host number)
+    # must pick what a number delta would pick, or the bounds lose accuracy or time
+    seen = []
+    roots = kl2clip._gaussian_roots
+
+    def spy(z2, delta, steps, host_delta=None):
+        seen.append((steps, host_delta))
+        return roots(z2, delta, steps, host_delta)
+
+    monkeypatch.setattr(kl2clip, "_gaussian_roots", spy)
+    z = torch.randn(8, 6, dtype=torch.float64)
+    table = kl2clip._GAUSSIAN_STEPS
+
+    def picked(delta, method="exact", **kw):
+        seen.clear()
+        gaussian_log_bounds(z, delta, method, **kw)
+        return seen[0]
+
+    for top, n in table:
+        assert picked(top) == (n, top)  # a number at a row's limit takes that row
+        t = torch.tensor(top / 2, dtype=torch.float64)
+        assert picked(t, delta_max=top) == (n, None)
+    assert picked(torch.tensor(0.01, dtype=torch.float64)) == (table[-1][1], None)
+    assert picked(torch.tensor(0.01, dtype=torch.float64), delta_max=50.0) == (table[-1][1], None)
+    assert picked(1e-12) == (table[0][1], None)  # below the floor: solved at it, scaled
+    # the reductions solve for delta / d
+    assert picked(15.0, "isotropic") == (7, 2.5)
+    assert picked(torch.tensor(0.1, dtype=torch.float64), "isotropic", delta_max=0.24)[0] == 2
+    top, n = table[-1]
+    assert picked(torch.tensor(top, dtype=torch.float64)) == (n, None)  # the limit passes
+
+
 def test_a_tensor_delta_takes_the_steps_of_its_known_bound():
     """A tensor delta (a compiled graph's, an accelerator's) cannot be read for the
     Newton steps: ``delta_max`` picks them, and the epsilon rule's bound holds for every

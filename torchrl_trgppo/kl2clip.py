@@ -742,14 +742,14 @@ def _gaussian_log_ratio(
             delta_t, factor = _small_delta(delta_t.expand(batch_shape))
         steps = next(n for top, n in table if solved <= top)
     c = _constants(dtype, zc.device)
-    z2_sides = z2.expand(2, *z2.shape)
+    # tau is [2, *batch]: both sides broadcast against z2's [*batch, d]
     if method == "reference":
         tau = _reverse_roots(z2, delta_t, steps)
-        log_ratio = _reverse_family_log_ratio(tau, z2_sides, c)
+        log_ratio = _reverse_family_log_ratio(tau, z2, c)
     else:
         host = None if isinstance(delta, torch.Tensor) or factor is not None else solved
         tau = _gaussian_roots(z2, delta_t, steps, host)
-        log_ratio = _gaussian_root_log_ratio(tau, z2_sides, delta_t, c)
+        log_ratio = _gaussian_root_log_ratio(tau, z2, delta_t, c)
     if scale != 1:
         log_ratio = log_ratio * scale
     if factor is not None:
