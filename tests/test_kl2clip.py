@@ -921,6 +921,53 @@ def test_the_solver_gets_the_steps_and_host_delta_it_should(monkeypatch):
     assert picked(torch.tensor(top, dtype=torch.float64)) == (n, None)  # the limit passes
 
 
+def test_delta_and_input_types_are_checked_by_name():
+    z = torch.randn(4, 3, dtype=torch.float64)
+    # integer tensors are deltas too; a float32 one is solved in z's float64
+    want = gaussian_log_bounds(z, 1.0)
+    for delta in (torch.tensor(1), torch.tensor(1, dtype=torch.int32)):
+        for a, b in zip(gaussian_log_bounds(z, delta), want):
+            torch.testing.assert_close(a, b, rtol=1e-9, atol=0)
+    d32 = torch.tensor(0.0123)
+    for a, b in zip(gaussian_log_bounds(z, d32), gaussian_log_bounds(z, float(d32))):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=0)
+    with pytest.raises(ValueError, match=r"^delta must be a real tensor, got dtype torch.bool"):
+        gaussian_log_bounds(z, torch.tensor(True))
+    with pytest.raises(
+        ValueError,
+        match=r"^delta must be non-negative and finite everywhere; got a tensor with negative "
+        r"or non-finite entries\.$",
+    ):
+        gaussian_log_bounds(z, torch.tensor([0.1, -0.1, 0.1, 0.1], dtype=torch.float64))
+    with pytest.raises(ValueError, match=r"^z must be a torch.Tensor, got ndarray\.$"):
+        gaussian_log_bounds(np.zeros((2, 3)), 0.1)
+
+
+def test_outputs_stay_on_the_inputs_device():
+    # the "meta" device computes shapes without values (validation reads values: off):
+    # an input the functions move to the computation's device must end up there, and
+    # every output on it (tensors left on the CPU would not mix with non-scalar ones)
+    meta = torch.device("meta")
+    z = torch.empty(4, 3, device=meta)
+    for method in ("exact", "isotropic", "reference"):
+        for delta in (0.02, torch.full((4,), 0.02)):  # a per-sample delta from the CPU
+            for out in gaussian_log_bounds(z, delta, method, validate=False):
+                assert out.device == meta and out.shape == (4,) and out.dtype == z.dtype
+    lp = torch.empty(5, device=meta)
+    assert discrete_log_bounds(lp, torch.full((5,), 0.02), validate=False)[1].device == meta
+    for eps in (0.2, torch.tensor(0.2, device=meta)):
+        delta = discrete_delta_from_epsilon(lp, torch.randn(5), eps)  # advantage on the CPU
+        assert delta.device == meta and delta.dtype == lp.dtype
+    delta = discrete_delta_from_epsilon(lp.view(1, 5), torch.randn(1, 5), 0.2, dim=-1)
+    assert delta.device == meta and delta.shape == (1, 1)
+    assert gaussian_delta_from_epsilon(torch.tensor(0.2, device=meta), 3).device == meta
+    for eps in (0.2, torch.tensor(0.2, device=meta)):
+        for out in truncate_log_bounds(
+            torch.empty(4, device=meta), torch.empty(4, device=meta), eps
+        ):
+            assert out.device == meta
+
+
 def test_a_tensor_delta_takes_the_steps_of_its_known_bound():
     """A tensor delta (a compiled graph's, an accelerator's) cannot be read for the
     Newton steps: ``delta_max`` picks them, and the epsilon rule's bound holds for every

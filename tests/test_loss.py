@@ -1035,3 +1035,58 @@ def test_squash_limits():
         torch.testing.assert_close(half, (torch.as_tensor(high) - low).double() / 2)
     mixed = squash_limits(torch.tensor([-1.0, -2.0]), torch.tensor([1.0, 1.0]))
     torch.testing.assert_close(mixed[0], torch.tensor([0.0, -0.5], dtype=torch.float64))
+
+
+def test_the_bounds_layer_keeps_the_device_and_the_float64_limits():
+    """On the "meta" device (shapes, no values), the fused truncation's limits and the
+    host-epsilon rule; in float64 the limits are float64's log(1 -/+ eps)."""
+    from torchrl_trgppo.bounds import gaussian_sample_log_bounds, host_epsilon
+
+    meta = torch.device("meta")
+    z, lp = torch.empty(4, 3, device=meta), torch.empty(4, device=meta)
+    for eps in (0.2, torch.tensor(0.2, device=meta)):
+        for out in gaussian_sample_log_bounds(z, lp, 0.02, eps, validate=False):
+            assert out.device == meta and out.shape == (4,)
+    eps_meta = torch.tensor(0.2, device=meta)
+    assert host_epsilon(eps_meta) is eps_meta  # not read: off the CPU it would synchronise
+    assert host_epsilon(torch.tensor(0.25)) == 0.25
+    z = torch.zeros(4, 3, dtype=torch.float64)  # at the mode, a narrow delta: PPO's range
+    lp = torch.zeros(4, dtype=torch.float64)
+    for eps in (0.2, torch.tensor(0.2, dtype=torch.float64)):
+        low, high = gaussian_sample_log_bounds(z, lp, 1e-4, eps)
+        e = torch.tensor(0.2, dtype=torch.float64)
+        assert low.dtype == torch.float64
+        assert (low == torch.log1p(-e)).all() and (high == torch.log1p(e)).all()
+
+
+def test_nested_keys_of_the_stored_parameters_are_read():
+    from torchrl_trgppo.bounds import stored_gaussian_params
+
+    torch.manual_seed(0)
+    net = TensorDictModule(
+        nn.Sequential(nn.Linear(OBS, 2 * ACT), NormalParamExtractor()),
+        ["observation"],
+        [("params", "loc"), ("params", "scale")],
+    )
+    actor = ProbabilisticActor(
+        net,
+        {"loc": ("params", "loc"), "scale": ("params", "scale")},
+        distribution_class=TanhNormal,
+        return_log_prob=True,
+    )
+    td = batch(actor)
+    loc, scale = stored_gaussian_params(actor, td)
+    assert loc is td["params", "loc"] and scale is td["params", "scale"]
+    loss = TRGClipPPOLoss(actor, critic())
+    assert ("params", "loc") in loss.in_keys and ("params", "scale") in loss.in_keys
+    expected = KLToClip(actor)(td.clone())
+    own = loss._bounds(td, None, (loc, scale), td.keys(True))  # the loss's fast path
+    torch.testing.assert_close(own[1], expected["clip_log_high"])
+    torch.testing.assert_close(own[0], expected["clip_log_low"])
+
+
+def test_a_module_that_is_no_actor_is_named():
+    from torchrl_trgppo.bounds import prob_module
+
+    with pytest.raises(TypeError, match=r"ProbabilisticActor\); got Linear\.$"):
+        prob_module(nn.Linear(2, 2))
