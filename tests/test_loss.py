@@ -706,6 +706,13 @@ def test_bounds_of_a_batch_with_several_dimensions_are_per_sample(dist_class):
         assert shaped[key].shape == shaped["action_log_prob"].shape == (4, B // 4)
         torch.testing.assert_close(shaped[key].reshape(-1), flat[key])
         torch.testing.assert_close(from_loss, shaped[key])
+    # the statistics are over the whole batch: one number each, those of the flat batch
+    loss = TRGClipPPOLoss(actor, critic(), delta="auto", log_statistics=True)
+    of_shaped, of_flat = loss(shaped.clone()), loss(shaped.clone().reshape(-1))
+    for key in ("clip_upper_mean", "clip_upper_max", "clip_lower_mean", "clip_lower_min",
+                "clip_wider_fraction", "kl_mean", "kl_max"):  # fmt: skip
+        assert of_shaped[key].shape == (), key
+        torch.testing.assert_close(of_shaped[key], of_flat[key])
 
 
 LIMITS = {"low": -2 * torch.ones(ACT), "high": 3 * torch.ones(ACT)}
@@ -819,14 +826,15 @@ def test_stored_bounds_of_the_wrong_shape_stop():
             loss(bad)
 
 
+@pytest.mark.parametrize("seed_dims", [0, 1])
 @pytest.mark.parametrize("as_tensor,eps", [(False, 0.1), (True, 0.25)])
-def test_statistics_count_a_range_wider_on_either_side(as_tensor, eps):
+def test_statistics_count_a_range_wider_on_either_side(as_tensor, eps, seed_dims):
     """clip_wider_fraction counts samples wider than PPO's range on either side, and
     not those at exactly PPO's range as the truncation rounds it in the bounds' dtype
     (float64 here, where float32 would round eps = 0.1's lower side and 0.25's upper side
     the other way); the means and extremes are over the last dimension, in the bounds'
-    dtype. clip_epsilon as a number (eager) and as ClipPPOLoss's float32 buffer
-    (compiled / accelerator) agree."""
+    dtype, over the whole batch or, with seed_dims=1, per run (row). clip_epsilon as a
+    number (eager) and as ClipPPOLoss's float32 buffer (compiled / accelerator) agree."""
     from torchrl_trgppo.loss import _statistics
 
     sides = torch.log1p(torch.tensor([-eps, eps], dtype=torch.float64)).tolist()
@@ -837,14 +845,19 @@ def test_statistics_count_a_range_wider_on_either_side(as_tensor, eps):
     log_high[1, 0] = upper  # the second row has one wider sample fewer
     kl = torch.rand(2, 4)
     clip = torch.tensor(eps) if as_tensor else eps
-    out = _statistics(log_low, log_high, kl, clip)
-    torch.testing.assert_close(out["clip_wider_fraction"], torch.tensor(5 / 8, dtype=torch.float64))
+    out = _statistics(log_low, log_high, kl, clip, seed_dims)
+    if seed_dims:
+        wider = torch.tensor([3 / 4, 2 / 4], dtype=torch.float64)
+    else:
+        wider = torch.tensor(5 / 8, dtype=torch.float64)
+        log_low, log_high, kl = log_low.reshape(-1), log_high.reshape(-1), kl.reshape(-1)
+    torch.testing.assert_close(out["clip_wider_fraction"], wider)
     torch.testing.assert_close(out["clip_upper_mean"], log_high.exp().mean(-1))
     torch.testing.assert_close(out["clip_lower_mean"], log_low.exp().mean(-1))
     torch.testing.assert_close(out["clip_upper_max"], log_high.exp().amax(-1))
     torch.testing.assert_close(out["clip_lower_min"], log_low.exp().amin(-1))
     torch.testing.assert_close(out["kl_max"], kl.double().amax(-1))
-    torch.testing.assert_close(out["kl_mean"], kl.double().mean())
+    torch.testing.assert_close(out["kl_mean"], kl.double().mean(-1))
 
 
 def test_resolve_delta_gives_each_policy_its_rule():

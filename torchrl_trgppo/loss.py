@@ -100,7 +100,8 @@ class TRGClipPPOLoss(ClipPPOLoss):
         anneal_factor (float): shrink bounds the loss computes itself towards 1 by this
             factor (ratio space); see :class:`~torchrl_trgppo.KLToClip`. Defaults to 1.
         validate (bool): check the bound inputs for NaN/infinite values. Defaults to True.
-        log_statistics (bool): add the clipping-range and KL statistics to the output.
+        log_statistics (bool): add the clipping-range and KL statistics to the output,
+            each over the whole batch (per run with ``seed_dims``).
             Defaults to False: at 64-sample minibatches they cost about a tenth of the
             loss (benchmarks/bench_loss_overhead.py); a trainer that wants them per
             batch computes them once after the update.
@@ -348,11 +349,15 @@ class TRGClipPPOLoss(ClipPPOLoss):
             else:
                 # unbiased per-sample estimate from samples of pi_old: r - 1 - log r
                 kl = torch.expm1(log_weight) - log_weight
-            td_out.update(_statistics(log_low, log_high, kl, self._host_epsilon()))
+            td_out.update(_statistics(log_low, log_high, kl, self._host_epsilon(), self.seed_dims))
         return td_out
 
 
-def _statistics(log_low, log_high, kl, clip_epsilon) -> dict:
+def _statistics(log_low, log_high, kl, clip_epsilon, seed_dims: int = 0) -> dict:
+    # over the whole batch whatever its dimensions, per run for the seed dimensions: one
+    # number per statistic (per run)
+    lead = log_low.shape[:seed_dims]
+    log_low, log_high, kl = (t.reshape(*lead, -1) for t in (log_low, log_high, kl))
     # stacked: at 64 samples each reduction is dispatch cost, not arithmetic
     dtype = log_high.dtype
     ratio_means = torch.stack([log_high, log_low]).exp().mean(-1)
@@ -369,7 +374,7 @@ def _statistics(log_low, log_high, kl, clip_epsilon) -> dict:
         "clip_upper_max": extremes[0],
         "clip_lower_mean": ratio_means[1],
         "clip_lower_min": extremes[1].reciprocal(),
-        "clip_wider_fraction": wider.to(dtype).mean(),
-        "kl_mean": kl.mean().to(dtype),
+        "clip_wider_fraction": wider.to(dtype).mean(-1),
+        "kl_mean": kl.mean(-1).to(dtype),
         "kl_max": maxes[2],
     }
