@@ -58,9 +58,10 @@ _DISCRETE_NEWTON_STEPS = 6
 # within 1e-9 (relative) of the converged one for any z, |z| up to 1e6 and d up to 100
 # (tests/test_kl2clip.py::test_gaussian_steps_table); a tensor delta gets the last row.
 # At 64-sample minibatches every step is dispatch cost: from the third-order start the
-# deltas that delta="auto" gives at eps = 0.2 (0.0003-0.038 for d = 100 to 1) take two.
+# deltas that delta="auto" gives at eps = 0.2 (0.0003-0.038 for d = 100 to 1) take two,
+# or one up to 0.001 (d >= 35 there; 1.6e-10 at worst; at 0.0054, d = 6's, it is 5e-8).
 _MAX_GAUSSIAN_DELTA = 10.0
-_GAUSSIAN_STEPS = ((0.04, 2), (0.3, 3), (1.0, 4), (2.0, 5), (5.0, 7), (_MAX_GAUSSIAN_DELTA, 11))
+_GAUSSIAN_STEPS = ((0.001, 1), (0.04, 2), (0.3, 3), (1.0, 4), (2.0, 5), (5.0, 7), (_MAX_GAUSSIAN_DELTA, 11))
 # method="reference": along its family KL(new || old) stops increasing for rho < 0.25
 # once delta/d > 0.259 (a second root appears); 7 steps are checked up to 0.18 (4e-15)
 _REFERENCE_MAX_DELTA_PER_DIM = 0.18
