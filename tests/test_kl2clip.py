@@ -167,6 +167,8 @@ def test_discrete_delta_rule_at_its_edges():
     # a log-prob just above 0 by rounding is p = 1: g(1, 1 - eps) = -log(1 - eps)
     got = discrete_delta_from_epsilon(torch.tensor([1e-7]), -torch.ones(1), eps)
     assert float(got) == pytest.approx(-math.log1p(-eps), rel=1e-6)
+    got = discrete_delta_from_epsilon(torch.tensor([[1e-7]]), -torch.ones(1, 1), eps, dim=-1)
+    assert float(got) == pytest.approx(-math.log1p(-eps), rel=1e-6)
     # float32 in: computed in float64, returned rounded to float32
     torch.manual_seed(0)
     lp = torch.rand(64, 32).clamp(1e-6, 1).log()
@@ -175,6 +177,8 @@ def test_discrete_delta_rule_at_its_edges():
     d64 = discrete_delta_from_epsilon(lp.double(), adv.double(), eps, dim=-1)
     assert d32.dtype == torch.float32 and d32.shape == (64, 1)  # dim kept, size 1
     assert torch.equal(d32, d64.float())
+    whole = [discrete_delta_from_epsilon(lp[k], adv[k], eps) for k in range(64)]
+    assert torch.equal(torch.stack(whole), d32.squeeze(-1))  # the whole-tensor path too
     # a tensor epsilon (a schedule's float32 buffer) is taken to float64 before its logs
     e = torch.tensor(eps)
     torch.testing.assert_close(
@@ -562,6 +566,18 @@ def test_reference_method_matches_an_independent_reverse_kl_solve(d):
         ref_low, ref_high = _reference_bounds_scipy(rho, delta / d)
         assert _rel(float(log_high[i]), d * ref_high) <= 1e-6, (d, rho)
         assert _rel(float(log_low[i]), d * ref_low) <= 1e-6, (d, rho)
+
+
+@pytest.mark.parametrize("rho", [0.3, 1.0])
+def test_reference_method_at_its_largest_delta(rho):
+    """At delta / d = 0.18, the limit, the lower root lies nearest the family's pole
+    (v = 0) and the budget is the widest: still the independent solve's bounds."""
+    top = kl2clip._REFERENCE_MAX_DELTA_PER_DIM
+    z = torch.tensor([[rho]], dtype=torch.float64)
+    log_low, log_high = gaussian_log_bounds(z, top, "reference")
+    ref_low, ref_high = _reference_bounds_scipy(rho, top)
+    assert _rel(float(log_high[0]), ref_high) <= 1e-6
+    assert _rel(float(log_low[0]), ref_low) <= 1e-6
 
 
 def test_reference_method_against_the_released_code_figure():
@@ -966,6 +982,51 @@ def test_outputs_stay_on_the_inputs_device():
             torch.empty(4, device=meta), torch.empty(4, device=meta), eps
         ):
             assert out.device == meta
+
+
+def test_the_constants_cache_holds_each_dtype_and_device_apart():
+    # white-box: the solver's 0-d constants and start coefficients are built once per
+    # (dtype, device) and per (d, ndim); a cache that mixed them would round float64
+    # work to float32 constants (-4/3) or put constants on the wrong device
+    kl2clip._CONSTANTS.clear()
+    c64 = kl2clip._constants(torch.float64, "cpu")
+    assert kl2clip._constants(torch.float64, torch.device("cpu")) is c64
+    c32 = kl2clip._constants(torch.float32, "cpu")
+    cmeta = kl2clip._constants(torch.float32, "meta")
+    assert c32 is not c64 and cmeta is not c32 and cmeta.one.device.type == "meta"
+    for c, dtype in ((c64, torch.float64), (c32, torch.float32)):
+        assert (c.one.dtype, c.half.dtype, c.two.dtype, c.four.dtype, c.sides.dtype) == (dtype,) * 5
+        assert (float(c.one), float(c.half), float(c.two), float(c.four)) == (1.0, 0.5, 2.0, 4.0)
+        assert c.sides.tolist() == [-1.0, 1.0] and c.tiny == torch.finfo(dtype).tiny
+    offsets, signs = c64.start_coefficients(6, 2)
+    assert signs.shape == offsets.shape == (3, 1, 1) and signs.dtype == torch.float64
+    assert signs.flatten().tolist() == [1.0, -4 / 3, 1.5]
+    assert offsets.flatten().tolist() == [6.0, 6 * 4 / 3, 9.0]
+    assert c64.start_coefficients(6, 2)[0] is offsets  # cached
+    assert c64.start_coefficients(3, 1)[0].shape == (3, 1)
+    assert cmeta.start_coefficients(2, 1)[1].device.type == "meta"
+    # and the bounds computed from a cleared cache are the bounds
+    z = _hard_z(3, seed=0)
+    want = gaussian_log_bounds(z, 0.02)
+    kl2clip._CONSTANTS.clear()
+    for a, b in zip(gaussian_log_bounds(z, 0.02), want):
+        assert torch.equal(a, b)
+
+
+def test_the_family_log_ratio_is_the_identity_s_at_the_roots():
+    """_gaussian_family_log_ratio (the explicit formula, for tests and the benchmark)
+    and _gaussian_root_log_ratio (the identity the solver uses) agree at the roots."""
+    c = kl2clip._constants(torch.float64, "cpu")
+    for d in (1, 3, 17):
+        z2 = _hard_z(d, seed=d).pow(2).clamp(max=1e8)
+        for delta in (0.001, 0.05, 2.0):
+            dl = torch.tensor(delta, dtype=torch.float64)
+            tau = kl2clip._gaussian_roots(z2, dl, 60)
+            explicit = kl2clip._gaussian_family_log_ratio(tau, z2, c)
+            identity = kl2clip._gaussian_root_log_ratio(tau, z2, dl, c)
+            torch.testing.assert_close(explicit, identity, rtol=1e-9, atol=1e-12)
+        zero = torch.zeros(2, z2.shape[0], dtype=torch.float64)
+        assert (kl2clip._gaussian_family_log_ratio(zero, z2, c) == 0).all()
 
 
 def test_a_tensor_delta_takes_the_steps_of_its_known_bound():

@@ -61,7 +61,15 @@ _DISCRETE_NEWTON_STEPS = 6
 # deltas that delta="auto" gives at eps = 0.2 (0.0003-0.038 for d = 100 to 1) take two,
 # or one up to 0.001 (d >= 35 there; 1.6e-10 at worst; at 0.0054, d = 6's, it is 5e-8).
 _MAX_GAUSSIAN_DELTA = 10.0
-_GAUSSIAN_STEPS = ((0.001, 1), (0.04, 2), (0.3, 3), (1.0, 4), (2.0, 5), (5.0, 7), (_MAX_GAUSSIAN_DELTA, 11))
+_GAUSSIAN_STEPS = (
+    (0.001, 1),
+    (0.04, 2),
+    (0.3, 3),
+    (1.0, 4),
+    (2.0, 5),
+    (5.0, 7),
+    (_MAX_GAUSSIAN_DELTA, 11),
+)
 # method="reference": along its family KL(new || old) stops increasing for rho < 0.25
 # once delta/d > 0.259 (a second root appears); 7 steps are checked up to 0.18 (4e-15)
 _REFERENCE_MAX_DELTA_PER_DIM = 0.18
@@ -336,7 +344,7 @@ def discrete_delta_from_epsilon(
         lp = log_prob.to(dtype).clamp(max=0.0)
         adv = advantage.reshape(log_prob.shape).to(device=lp.device)
         reduce = {"dim": dim, "keepdim": True}
-    log_up, log_down = _log_epsilon_sides(clip_epsilon, dtype, lp.device)
+    log_up, log_down = _log_epsilon_sides(clip_epsilon, dtype)
     ninf = torch.full_like(lp, -math.inf)
     usable_up = (adv > 0) & (lp + log_up < 0)
     lp_plus = torch.where(usable_up, lp, ninf).amax(**reduce)
@@ -807,7 +815,7 @@ def gaussian_delta_from_epsilon(
     d = action_dim
     if isinstance(clip_epsilon, torch.Tensor):
         dtype = _compute_dtype(clip_epsilon.device)
-        log_up, log_down = _log_epsilon_sides(clip_epsilon, dtype, clip_epsilon.device)
+        log_up, log_down = _log_epsilon_sides(clip_epsilon, dtype)
         log_r, expm1 = (log_up if side == "upper" else log_down), torch.expm1
     else:
         log_r = math.log1p(clip_epsilon) if side == "upper" else math.log1p(-clip_epsilon)
@@ -838,10 +846,11 @@ def _check_epsilon(clip_epsilon) -> None:
         raise ValueError(f"clip_epsilon must lie in [0, 1), got {clip_epsilon!r}.")
 
 
-def _log_epsilon_sides(clip_epsilon, dtype: torch.dtype, device) -> tuple:
-    """``(log(1+eps), log(1-eps))``, as tensors of ``dtype`` for a tensor epsilon."""
+def _log_epsilon_sides(clip_epsilon, dtype: torch.dtype) -> tuple:
+    """``(log(1+eps), log(1-eps))``, as 0-d tensors of ``dtype`` for a tensor epsilon (on
+    its own device: a 0-d tensor mixes with tensors on any device)."""
     if isinstance(clip_epsilon, torch.Tensor):
-        eps = clip_epsilon.to(device=device, dtype=dtype).reshape(())
+        eps = clip_epsilon.to(dtype=dtype).reshape(())
         return torch.log1p(eps), torch.log1p(-eps)
     return math.log1p(clip_epsilon), math.log1p(-clip_epsilon)
 
