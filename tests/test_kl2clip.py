@@ -1027,6 +1027,12 @@ def test_the_family_log_ratio_is_the_identity_s_at_the_roots():
             torch.testing.assert_close(explicit, identity, rtol=1e-9, atol=1e-12)
         zero = torch.zeros(2, z2.shape[0], dtype=torch.float64)
         assert (kl2clip._gaussian_family_log_ratio(zero, z2, c) == 0).all()
+        # d is the last axis whatever the batch layout
+        z2_3d, tau_3d = z2[:1080].reshape(2, 540, d), tau[:, :1080].reshape(2, 2, 540)
+        torch.testing.assert_close(
+            kl2clip._gaussian_family_log_ratio(tau_3d, z2_3d, c),
+            explicit[:, :1080].reshape(2, 2, 540),
+        )
 
 
 def test_a_tensor_delta_takes_the_steps_of_its_known_bound():
