@@ -1062,7 +1062,8 @@ def test_the_bounds_layer_keeps_the_device_and_the_float64_limits():
             assert out.device == meta and out.shape == (4,)
     eps_meta = torch.tensor(0.2, device=meta)
     assert host_epsilon(eps_meta) is eps_meta  # not read: off the CPU it would synchronise
-    assert host_epsilon(torch.tensor(0.25)) == 0.25
+    read = host_epsilon(torch.tensor(0.25))  # a CPU tensor: read, a number
+    assert type(read) is float and read == 0.25
     z = torch.zeros(4, 3, dtype=torch.float64)  # at the mode, a narrow delta: PPO's range
     lp = torch.zeros(4, dtype=torch.float64)
     for eps in (0.2, torch.tensor(0.2, dtype=torch.float64)):
