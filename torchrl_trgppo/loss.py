@@ -353,7 +353,7 @@ class TRGClipPPOLoss(ClipPPOLoss):
         return td_out
 
 
-def _statistics(log_low, log_high, kl, clip_epsilon, seed_dims: int = 0) -> dict:
+def _statistics(log_low, log_high, kl, clip_epsilon, seed_dims: int) -> dict:
     # over the whole batch whatever its dimensions, per run for the seed dimensions: one
     # number per statistic (per run)
     lead = log_low.shape[:seed_dims]
