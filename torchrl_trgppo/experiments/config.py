@@ -81,6 +81,8 @@ def _check_types(cfg) -> None:
     number("ppo.max_grad_norm", 0.0, math.inf)
     number("ppo.critic_coeff", 0.0, math.inf, low_open=False)
     number("algo.entropy_coeff", 0.0, math.inf, low_open=False)
+    number("algo.dtarg", 0.0, math.inf)  # the KL penalty's (absent elsewhere)
+    number("algo.beta", 0.0, math.inf)
     for path in ("resume", "progress", "compile", "ppo.anneal_lr", "ppo.clip_value",
                  "ppo.normalize_advantage", "env.obs_norm", "env.reward_norm"):  # fmt: skip
         v = get(path)
@@ -178,10 +180,6 @@ def validate_config(cfg, run_dir: Path) -> None:
     if not 0 < float(algo.clip_epsilon) < 1:
         raise ConfigError(f"algo.clip_epsilon must lie in (0, 1), got {algo.clip_epsilon}.")
     if algo.loss == "kl_penalty":
-        for name in ("dtarg", "beta"):
-            v = algo.get(name, None)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < math.inf:
-                raise ConfigError(f"algo.{name} must be a positive number, got {v!r}.")
         update = algo.get("beta_update", "iteration")
         if update not in BETA_UPDATES:
             raise ConfigError(f"algo.beta_update must be one of {BETA_UPDATES}, got {update!r}.")
