@@ -59,6 +59,13 @@ def test_report_on_real_runs(tmp_path):
     assert (out / "hopper" / "trgppo" / "seed1" / "metrics.csv").is_file()
     table = (out / "table.md").read_text()
     assert "| hopper | trgppo | 2 |" in table and "3200.5" in table
+    # the stability table: PPO's maximal KL is the unit, its clipping range PPO's 1.2
+    stable = table[table.index("Stability") :]
+    ppo_row = next(line for line in stable.splitlines() if "| hopper | ppo | 2 |" in line)
+    assert ppo_row.split("|")[6].strip() == "1.00"
+    assert ppo_row.split("|")[7].strip().startswith("1.20 ±")
+    kl = [report._run_mean(r, "kl_max") for r in runs if r["algo"] == "trgppo"]
+    assert f"{np.mean(kl):.3f} ± {np.std(kl):.3f}" in stable
     for png in ("returns.png", "entropy.png", "clip_upper_mean.png", "kl_max.png"):
         assert (out / png).stat().st_size > 1000
     # rliable's statistics: per task and algorithm, P(improvement) per task, over tasks
@@ -170,3 +177,39 @@ def test_aggregate_covers_the_tasks_each_algorithm_ran():
     assert agg["probability_of_improvement_tasks"][name] == ["hopper", "walker2d"]
     p, low, high = agg["probability_of_improvement"][name]
     assert 0.5 < low <= p <= high <= 1  # 400 ahead on both tasks, spread 50
+
+
+def test_the_exact_bounds_are_compared_with_the_released_ones():
+    """``trgppo > trgppo_paper`` per task and over the tasks both ran, in
+    ``statistics.json`` and in its table: where the exact bounds differ from the
+    authors' approximation."""
+    from torchrl_trgppo.experiments.statistics import rliable_statistics
+
+    rng = np.random.default_rng(2)
+
+    def cell(env, algo, mean, n=6):
+        return [{"protocol": "paper", "env": env, "algo": algo, "seed": k,
+                 "avg_return_last40": float(mean + 50 * rng.standard_normal())}
+                for k in range(n)]  # fmt: skip
+
+    runs = (cell("hopper", "ppo", 2000) + cell("hopper", "trgppo_paper", 2000)
+            + cell("hopper", "trgppo", 1500) + cell("swimmer", "ppo", 100)
+            + cell("swimmer", "trgppo_paper", 100, 5) + cell("swimmer", "trgppo", 100))  # fmt: skip
+    ids = {"hopper": "Hopper-v5", "swimmer": "Swimmer-v5"}
+    stats = rliable_statistics(runs, ids, reps=300)
+    s = stats["paper"]
+    name = "trgppo > trgppo_paper"
+    p, low, high = s["probability_of_improvement"]["hopper"][name]
+    assert 0 <= low <= p <= high < 0.5  # 500 behind, spread 50
+    assert name in s["probability_of_improvement"]["swimmer"]
+    assert s["aggregate"]["probability_of_improvement_tasks"][name] == ["hopper", "swimmer"]
+    # the pairs against PPO keep their own bootstrap streams
+    alone = rliable_statistics([r for r in runs if r["algo"] != "trgppo_paper"], ids, reps=300)
+    against_ppo = "trgppo > ppo"
+    assert (
+        alone["paper"]["probability_of_improvement"]["hopper"][against_ppo]
+        == s["probability_of_improvement"]["hopper"][against_ppo]
+    )
+    table = report.statistics_table(stats)
+    assert "| paper | hopper | 6 / 6 |" in table and "| paper | swimmer | 6 / 5 |" in table
+    assert "| paper | all (hopper, swimmer), PPO-normalised | |" in table

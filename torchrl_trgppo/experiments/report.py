@@ -338,8 +338,52 @@ def write_table(runs: list[dict], out: Path) -> str:
     text = "\n".join(lines) + "\n"
     if len(paper_style) > 4:
         text += "\n" + "\n".join(paper_style) + "\n"
+    text += "\n" + stability_table(runs)
     (out / "table.md").write_text(text)
     return text
+
+
+def _run_mean(run: dict, column: str) -> float:
+    values = run["metrics"].get(column)
+    if values is None or not np.isfinite(values).any():
+        return math.nan
+    return float(np.nanmean(values))
+
+
+def stability_table(runs: list[dict]) -> str:
+    """The paper's stability claim as numbers: per cell the maximal per-state KL of each
+    update (``kl_max``), the mean and the widest upper clipping range of each batch, each
+    averaged over a run's iterations and then over its seeds, and the maximal KL as a
+    multiple of PPO's on the same task and protocol (no range for the KL penalty, which
+    does not clip)."""
+    ppo = {
+        (protocol, env): np.nanmean([_run_mean(r, "kl_max") for r in rs])
+        for (protocol, env, algo), rs in _cells(runs)
+        if algo == "ppo"
+    }
+    lines = [
+        "Stability (per run the mean over its iterations, then mean ± std over seeds; the "
+        "paper's claim: TRGPPO's maximal KL stays near PPO's):",
+        "",
+        "| protocol | task | algo | seeds | max KL(pi_old \\|\\| pi) | x PPO's "
+        "| mean upper clipping range | widest upper clipping range |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for (protocol, env, algo), rs in _cells(runs):
+        kl = [_run_mean(r, "kl_max") for r in rs]
+        if not np.isfinite(kl).any():
+            continue
+        base = ppo.get((protocol, env), math.nan)
+        ratio = np.nanmean(kl) / base if np.isfinite(base) and base > 0 else math.nan
+        # the KL penalty does not clip: its logged range is the unused clip_epsilon's
+        clipped = not algo.startswith("ppo_penalty")
+        upper = _fmt([_run_mean(r, "clip_upper_mean") for r in rs], 1, 2) if clipped else ""
+        widest = _fmt([_run_mean(r, "clip_upper_max") for r in rs], 1, 2) if clipped else ""
+        lines.append(
+            f"| {protocol} | {env} | {algo} | {len(rs)} | {_fmt(kl, 1, 3)} | "
+            f"{'' if not np.isfinite(ratio) else f'{ratio:.2f}'} | {upper} | {widest} |"
+        )
+    return "\n".join(lines) + "\n"
 
 
 def _paper_column(algo: str) -> str | None:
@@ -584,6 +628,32 @@ def statistics_table(stats: dict) -> str:
             )
     lines.append("")
     lines.append("PPO-normalised: (score - random policy) / (PPO's mean - random policy) per task.")
+    exact = [
+        "",
+        "The exact bounds against the released ones: P(a `trgppo` run beats a `trgppo_paper` "
+        "run), the same score:",
+        "",
+        "| protocol | task | runs (`trgppo` / `trgppo_paper`) | P(`trgppo` > `trgppo_paper`) |",
+        "|---|---|---|---|",
+    ]
+    name = "trgppo > trgppo_paper"
+    for protocol, s in stats.items():
+        for env, entries in s["probability_of_improvement"].items():
+            if name in entries:
+                runs = s["tasks"][env]
+                exact.append(
+                    f"| {protocol} | {env} | {runs['trgppo']['runs']} / "
+                    f"{runs['trgppo_paper']['runs']} | {iv(entries[name], 2)} |"
+                )
+        agg = s["aggregate"]
+        if name in agg.get("probability_of_improvement", {}):
+            tasks = agg["probability_of_improvement_tasks"][name]
+            exact.append(
+                f"| {protocol} | all ({', '.join(tasks)}), PPO-normalised | | "
+                f"{iv(agg['probability_of_improvement'][name], 2)} |"
+            )
+    if len(exact) > 5:
+        lines += exact
     return "\n".join(lines) + "\n"
 
 

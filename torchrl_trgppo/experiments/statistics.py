@@ -2,7 +2,8 @@
 
 Per task and algorithm: the IQM and the mean of the runs' scores with stratified-bootstrap
 95% intervals; per task and over tasks: the probability that an algorithm's run beats a
-PPO run; performance profiles. A run's score is its average return over the last 40% of
+PPO run (and that a run with this project's exact bounds beats one with the authors'
+released bounds); performance profiles. A run's score is its average return over the last 40% of
 its training episodes (the per-seed metric of the report). Over tasks, scores are
 normalised per task as ``(score - random) / (ppo - random)``: 0 is a uniform random
 policy's return, 1 the mean of PPO's runs on that task, so "1" means "as good as PPO".
@@ -27,6 +28,9 @@ __all__ = ["plot_statistics", "random_policy_return", "rliable_statistics"]
 BASELINE = "ppo"
 # the algorithms compared with PPO, where the runs have them
 CHALLENGERS = ("trgppo_paper", "trgppo", "trgppo_isotropic", "ppo_penalty")
+# (challenger, baseline) pairs of the probability of improvement: each against PPO, and
+# this project's exact bounds against the authors' released ones
+COMPARISONS = (*((c, BASELINE) for c in CHALLENGERS), ("trgppo", "trgppo_paper"))
 
 
 def random_policy_return(env_id: str, episodes: int = 20, seed: int = 0) -> float:
@@ -104,7 +108,8 @@ def rliable_statistics(runs: list[dict], env_ids: dict[str, str], reps: int = 20
 
     Returns:
         One entry per protocol, each with ``tasks`` (per task and algorithm: ``runs``,
-        ``iqm``, ``mean``), ``probability_of_improvement`` (per task: ``"<algo> > ppo"``),
+        ``iqm``, ``mean``), ``probability_of_improvement`` (per task: ``"<algo> > ppo"``
+        and ``"trgppo > trgppo_paper"``),
         ``aggregate`` (over PPO-normalised tasks) and ``normalisation`` (per task: the
         random policy's and PPO's mean return); every interval is
         ``[point, low, high]``.
@@ -138,19 +143,19 @@ def rliable_statistics(runs: list[dict], env_ids: dict[str, str], reps: int = 20
                 tasks[env][algo] = entry
         poi: dict = {}
         for env in envs:
-            base = _scores(mine, protocol, env, BASELINE)
-            for algo in CHALLENGERS:
+            for algo, baseline in COMPARISONS:
                 x = _scores(mine, protocol, env, algo)
+                base = _scores(mine, protocol, env, baseline)
                 if len(x) < 2 or len(base) < 2:
                     continue
-                key = f"{algo},{BASELINE}"
+                key = f"{algo},{baseline}"
                 point, ci = _estimates(
                     (seed, protocol, env, key),
                     {key: (x[:, None], base[:, None])},
                     metrics.probability_of_improvement,
                     reps=reps,
                 )
-                poi.setdefault(env, {})[f"{algo} > {BASELINE}"] = _interval(
+                poi.setdefault(env, {})[f"{algo} > {baseline}"] = _interval(
                     point[key], ci[key][:, 0]
                 )
         # over tasks: normalised scores, the same number of runs on every task
@@ -188,25 +193,28 @@ def rliable_statistics(runs: list[dict], env_ids: dict[str, str], reps: int = 20
                     "normalised_iqm": _interval(point[algo][0], ci[algo][:, 0]),
                     "normalised_mean": _interval(point[algo][1], ci[algo][:, 1]),
                 }
-            for algo in CHALLENGERS:
-                if algo not in matrices or BASELINE not in matrices:
+            for algo, baseline in COMPARISONS:
+                if algo not in matrices or baseline not in matrices:
                     continue
-                # over the tasks both ran: the challenger's, PPO has them all
-                tasks_n = algo_tasks[algo]
-                n_base = min(len(_scores(mine, protocol, e, BASELINE)) for e in tasks_n)
-                key = f"{algo},{BASELINE}"
+                # over the tasks both ran (against PPO: the challenger's, PPO has them all)
+                tasks_n = [e for e in algo_tasks[algo] if e in algo_tasks[baseline]]
+                if not tasks_n:
+                    continue
+                n = min(len(_scores(mine, protocol, e, algo)) for e in tasks_n)
+                n_base = min(len(_scores(mine, protocol, e, baseline)) for e in tasks_n)
+                key = f"{algo},{baseline}"
                 point, ci = _estimates(
                     (seed, protocol, "aggregate", key),
                     {
                         key: (
-                            matrices[algo],
-                            _normalised(mine, protocol, norm, BASELINE, tasks_n, n_base),
+                            _normalised(mine, protocol, norm, algo, tasks_n, n),
+                            _normalised(mine, protocol, norm, baseline, tasks_n, n_base),
                         )
                     },
                     metrics.probability_of_improvement,
                     reps=reps,
                 )
-                name = f"{algo} > {BASELINE}"
+                name = f"{algo} > {baseline}"
                 aggregate.setdefault("probability_of_improvement", {})[name] = _interval(
                     point[key], ci[key][:, 0]
                 )
@@ -252,11 +260,13 @@ def plot_statistics(stats: dict, out: Path) -> list[Path]:
         pairs = {}
         for env, entries in s["probability_of_improvement"].items():
             for name, (p, lo, hi) in entries.items():
-                pairs[f"{name.split(' > ')[0]} ({env}),ppo"] = (p, lo, hi)
+                algo, baseline = name.split(" > ")
+                pairs[f"{algo} ({env}),{baseline}"] = (p, lo, hi)
         agg = s["aggregate"]
         for name, (p, lo, hi) in agg.get("probability_of_improvement", {}).items():
             n_tasks = len(agg["probability_of_improvement_tasks"][name])
-            pairs[f"{name.split(' > ')[0]} ({n_tasks} tasks),ppo"] = (p, lo, hi)
+            algo, baseline = name.split(" > ")
+            pairs[f"{algo} ({n_tasks} tasks),{baseline}"] = (p, lo, hi)
         if pairs:
             fig, ax = plt.subplots(figsize=(7, 0.4 * len(pairs) + 1.6), dpi=120)
             plot_utils.plot_probability_of_improvement(
@@ -264,7 +274,7 @@ def plot_statistics(stats: dict, out: Path) -> list[Path]:
                 {k: np.array([[v[1]], [v[2]]]) for k, v in pairs.items()},
                 ax=ax, labelsize=9, ticklabelsize=8,
             )  # fmt: skip
-            fig.suptitle(f"P(a run beats a PPO run), protocol={protocol}, 95% CI", fontsize=9)
+            fig.suptitle(f"P(X's run beats Y's), protocol={protocol}, 95% CI", fontsize=9)
             fig.tight_layout(rect=(0, 0, 1, 0.88))
             path = out / f"probability_of_improvement_{protocol}.png"
             fig.savefig(path)
