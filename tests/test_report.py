@@ -48,8 +48,15 @@ def test_report_on_real_runs(tmp_path):
                 )  # fmt: skip
             Trainer(cfg, tmp_path / "runs" / f"{algo}{seed}").run(progress=False)
     out = tmp_path / "out"
+    out.mkdir()
+    (out / "NOTES.md").write_text("## Observations\n\nold\n\n## Conclusion\n\nact on this\n")
     runs = report.report(tmp_path / "runs", out, copy_metrics=True)
     assert len(runs) == 4
+    # the hand-written conclusion goes before the tables, the other notes after the figures
+    readme = (out / "README.md").read_text()
+    assert readme.index("## Conclusion") < readme.index("## Ours") < readme.index("## Figures")
+    assert readme.index("## Figures") < readme.index("## Observations")
+    assert readme.count("act on this") == 1
     with open(out / "summary.csv") as f:
         rows = list(csv.DictReader(f))
     assert {r["algo"] for r in rows} == {"ppo", "trgppo"}
@@ -60,12 +67,14 @@ def test_report_on_real_runs(tmp_path):
     table = (out / "table.md").read_text()
     assert "| hopper | trgppo | 2 |" in table and "3200.5" in table
     # the stability table: PPO's maximal KL is the unit, its clipping range PPO's 1.2
-    stable = table[table.index("Stability") :]
+    stable = table[table.index("Stability and exploration") :]
     ppo_row = next(line for line in stable.splitlines() if "| hopper | ppo | 2 |" in line)
     assert ppo_row.split("|")[6].strip() == "1.00"
     assert ppo_row.split("|")[7].strip().startswith("1.20 ±")
     kl = [report._run_mean(r, "kl_max") for r in runs if r["algo"] == "trgppo"]
     assert f"{np.mean(kl):.3f} ± {np.std(kl):.3f}" in stable
+    entropy = [report.last_share_mean(r["metrics"]["entropy"]) for r in runs if r["algo"] == "ppo"]
+    assert ppo_row.split("|")[9].strip() == f"{np.mean(entropy):.2f} ± {np.std(entropy):.2f}"
     for png in ("returns.png", "entropy.png", "clip_upper_mean.png", "kl_max.png"):
         assert (out / png).stat().st_size > 1000
     # rliable's statistics: per task and algorithm, P(improvement) per task, over tasks

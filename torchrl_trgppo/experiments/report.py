@@ -343,6 +343,11 @@ def write_table(runs: list[dict], out: Path) -> str:
     return text
 
 
+def _last_share_of(run: dict, column: str, share: float = 0.4) -> float:
+    values = run["metrics"].get(column)
+    return math.nan if values is None else last_share_mean(values, share)
+
+
 def _run_mean(run: dict, column: str) -> float:
     values = run["metrics"].get(column)
     if values is None or not np.isfinite(values).any():
@@ -351,23 +356,24 @@ def _run_mean(run: dict, column: str) -> float:
 
 
 def stability_table(runs: list[dict]) -> str:
-    """The paper's stability claim as numbers: per cell the maximal per-state KL of each
-    update (``kl_max``), the mean and the widest upper clipping range of each batch, each
-    averaged over a run's iterations and then over its seeds, and the maximal KL as a
-    multiple of PPO's on the same task and protocol (no range for the KL penalty, which
-    does not clip)."""
+    """The paper's stability and exploration claims as numbers: per cell the maximal
+    per-state KL of each update (``kl_max``), the mean and the widest upper clipping range
+    of each batch, each averaged over a run's iterations, and the policy's entropy over
+    the last 40% of them, then over seeds; the maximal KL also as a multiple of PPO's on
+    the same task and protocol (no range for the KL penalty, which does not clip)."""
     ppo = {
         (protocol, env): np.nanmean([_run_mean(r, "kl_max") for r in rs])
         for (protocol, env, algo), rs in _cells(runs)
         if algo == "ppo"
     }
     lines = [
-        "Stability (per run the mean over its iterations, then mean ± std over seeds; the "
-        "paper's claim: TRGPPO's maximal KL stays near PPO's):",
+        "Stability and exploration (per run the mean over its iterations, the entropy over "
+        "the last 40% of them, then mean ± std over seeds; the paper's claims: TRGPPO's "
+        "maximal KL stays near PPO's, its entropy is higher):",
         "",
         "| protocol | task | algo | seeds | max KL(pi_old \\|\\| pi) | x PPO's "
-        "| mean upper clipping range | widest upper clipping range |",
-        "|---|---|---|---|---|---|---|---|",
+        "| mean upper clipping range | widest upper clipping range | entropy, last 40% |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for (protocol, env, algo), rs in _cells(runs):
         kl = [_run_mean(r, "kl_max") for r in rs]
@@ -381,7 +387,8 @@ def stability_table(runs: list[dict]) -> str:
         widest = _fmt([_run_mean(r, "clip_upper_max") for r in rs], 1, 2) if clipped else ""
         lines.append(
             f"| {protocol} | {env} | {algo} | {len(rs)} | {_fmt(kl, 1, 3)} | "
-            f"{'' if not np.isfinite(ratio) else f'{ratio:.2f}'} | {upper} | {widest} |"
+            f"{'' if not np.isfinite(ratio) else f'{ratio:.2f}'} | {upper} | {widest} | "
+            f"{_fmt([_last_share_of(r, 'entropy') for r in rs], 1, 2)} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -545,8 +552,21 @@ so the numbers need not agree.
 """
     notes = out / "NOTES.md"  # hand-written observations survive regeneration
     if notes.is_file():
-        text += "\n" + notes.read_text()
+        conclusion, rest = _split_conclusion(notes.read_text())
+        if conclusion:  # what a reader acts on goes before the tables it summarises
+            text = text.replace("\n## Ours\n", f"\n{conclusion}\n## Ours\n", 1)
+        text += "\n" + rest
     (out / "README.md").write_text(text)
+
+
+def _split_conclusion(notes: str) -> tuple[str, str]:
+    """``notes`` as (its ``## Conclusion...`` section, everything else)."""
+    parts = ("\n" + notes).split("\n## ")
+    first, sections = parts[0], [f"## {p}" for p in parts[1:]]
+    conclusion = [p for p in sections if p.startswith("## Conclusion")]
+    rest = [p for p in sections if not p.startswith("## Conclusion")]
+    body = "\n".join(([first.strip("\n") + "\n"] if first.strip() else []) + rest)
+    return ("\n".join(conclusion), body)
 
 
 def _stat_figures(out: Path) -> list[Path]:
