@@ -75,8 +75,9 @@ def test_report_on_real_runs(tmp_path):
     assert f"{np.mean(kl):.3f} ± {np.std(kl):.3f}" in stable
     entropy = [report.last_share_mean(r["metrics"]["entropy"]) for r in runs if r["algo"] == "ppo"]
     assert ppo_row.split("|")[9].strip() == f"{np.mean(entropy):.2f} ± {np.std(entropy):.2f}"
-    for png in ("returns.png", "entropy.png", "clip_upper_mean.png", "kl_max.png"):
-        assert (out / png).stat().st_size > 1000
+    for stem in ("returns", "entropy", "clip_upper_mean", "kl_max"):
+        assert (out / f"{stem}_modern.png").stat().st_size > 1000
+        assert f"({stem}_modern.png)" in readme
     # rliable's statistics: per task and algorithm, P(improvement) per task, over tasks
     stats = json.loads((out / "statistics.json").read_text())["modern"]
     for algo in ("ppo", "trgppo"):

@@ -428,52 +428,89 @@ def _mean_band(y: np.ndarray, reps: int = 1000, seed: int = 0):
     return mean, low, high
 
 
+# one colour per algorithm in every panel and figure
+_COLOURS = {"ppo": "C0", "trgppo_paper": "C1", "trgppo": "C2", "ppo_penalty": "C3",
+            "ppo_penalty_minibatch": "C4", "trgppo_isotropic": "C5"}  # fmt: skip
+
+FIGURES = (
+    ("return_mean100", "episode return (mean of 100)", "returns"),
+    ("eval_return", "evaluation return (mode, after each update)", "eval_returns"),
+    ("entropy", "policy entropy", "entropy"),
+    ("clip_upper_mean", "upper clipping range, batch mean", "clip_upper_mean"),
+    ("clip_upper_max", "upper clipping range, batch max", "clip_upper_max"),
+    ("kl_max", "max KL(pi_old || pi) over states", "kl_max"),
+)
+
+
 def plot_figures(runs: list[dict], out: Path) -> list[Path]:
-    """The paper's figures: return, entropy, upper clipping range and max KL per update."""
+    """The paper's figures: return, entropy, upper clipping range and max KL per update,
+    one figure per protocol (``<name>_<protocol>.png``), a panel per task, one colour
+    and one legend entry per algorithm."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = [
-        ("return_mean100", "episode return (mean of 100)", "returns.png"),
-        ("eval_return", "evaluation return (mode, after each update)", "eval_returns.png"),
-        ("entropy", "policy entropy", "entropy.png"),
-        ("clip_upper_mean", "upper clipping range, batch mean", "clip_upper_mean.png"),
-        ("clip_upper_max", "upper clipping range, batch max", "clip_upper_max.png"),
-        ("kl_max", "max KL(pi_old || pi) over states", "kl_max.png"),
-    ]
-    envs = sorted({r["env"] for r in runs})
-    several = len({r.get("protocol", "modern") for r in runs}) > 1
     written = []
-    for key, label, name in panels:
-        if not any(key in r["metrics"] for r in runs):
-            continue
-        fig, axes = plt.subplots(1, len(envs), figsize=(4 * len(envs), 3.2), dpi=110, squeeze=False)
-        for ax, env in zip(axes[0], envs):
-            for (protocol, _, algo), rs in _cells([r for r in runs if r["env"] == env]):
-                rs = [r for r in rs if key in r["metrics"]]
-                if not rs:
-                    continue
-                n = min(len(r["metrics"]["frames"]) for r in rs)
-                x = rs[0]["metrics"]["frames"][:n]
-                y = np.stack([r["metrics"][key][:n] for r in rs])
-                mean, low, high = _mean_band(y)
-                tag = f"{algo} [{protocol}]" if several else algo
-                ax.plot(x, mean, lw=1.3, label=f"{tag} ({len(rs)})")
-                ax.fill_between(x, low, high, alpha=0.2)
-            if key == "kl_max":
-                ax.set_yscale("log")
-            ax.set_title(env, fontsize=9)
-            ax.set_xlabel("frames")
-            if ax.get_legend_handles_labels()[0]:
-                ax.legend(fontsize=7)  # on every panel: each task may hold other algorithms
-        axes[0][0].set_ylabel(label, fontsize=8)
-        fig.suptitle("mean over seeds, 95% bootstrap interval over seeds", fontsize=8)
-        fig.tight_layout()
-        fig.savefig(out / name)
-        plt.close(fig)
-        written.append(out / name)
+    for protocol in sorted({r.get("protocol", "modern") for r in runs}):
+        mine = [r for r in runs if r.get("protocol", "modern") == protocol]
+        envs = sorted({r["env"] for r in mine})
+        algos = sorted({r["algo"] for r in mine})
+        colours = {a: _COLOURS.get(a) for a in algos}
+        spare = iter(f"C{k}" for k in range(len(_COLOURS), 10))
+        colours = {a: c or next(spare, "k") for a, c in colours.items()}
+        cols = min(3, len(envs))
+        rows = -(-len(envs) // cols)
+        for key, label, stem in FIGURES:
+            if not any(key in r["metrics"] for r in mine):
+                continue
+            fig, axes = plt.subplots(
+                rows, cols, figsize=(4.2 * cols, 3.0 * rows + 0.6), dpi=110, squeeze=False
+            )
+            handles = {}
+            for ax, env in zip(axes.flat, envs):
+                seeds = []
+                for (_, _, algo), rs in _cells([r for r in mine if r["env"] == env]):
+                    rs = [r for r in rs if key in r["metrics"]]
+                    if not rs:
+                        continue
+                    n = min(len(r["metrics"]["frames"]) for r in rs)
+                    x = rs[0]["metrics"]["frames"][:n]
+                    y = np.stack([r["metrics"][key][:n] for r in rs])
+                    mean, low, high = _mean_band(y)
+                    (line,) = ax.plot(x, mean, lw=1.3, color=colours[algo], label=algo)
+                    ax.fill_between(x, low, high, alpha=0.2, color=colours[algo])
+                    handles.setdefault(algo, line)
+                    seeds.append(len(rs))
+                if key == "kl_max":
+                    ax.set_yscale("log")
+                span = f"{min(seeds)}" if seeds and min(seeds) == max(seeds) else (
+                    f"{min(seeds)}-{max(seeds)}" if seeds else "0")  # fmt: skip
+                ax.set_title(f"{env} ({span} seeds)", fontsize=9)
+                ax.set_xlabel("frames", fontsize=8)
+                ax.set_ylabel(label, fontsize=8)
+                ax.tick_params(labelsize=7)
+            spare_axes = list(axes.flat)[len(envs) :]
+            for ax in spare_axes:
+                ax.axis("off")
+            legend = ([handles[a] for a in algos if a in handles],
+                      [a for a in algos if a in handles])  # fmt: skip
+            if spare_axes:  # the legend in the grid's empty panel, else below the grid
+                spare_axes[0].legend(*legend, loc="center", fontsize=9, frameon=False)
+                bottom = 0.0
+            else:
+                fig.legend(*legend, loc="lower center", ncol=min(6, len(handles)),
+                           fontsize=8, frameon=False)  # fmt: skip
+                bottom = 0.6 / (3.0 * rows + 0.6)
+            fig.suptitle(
+                f"protocol={protocol}: mean over seeds, 95% bootstrap interval over seeds",
+                fontsize=9,
+            )
+            fig.tight_layout(rect=(0, bottom, 1, 1))
+            path = out / f"{stem}_{protocol}.png"
+            fig.savefig(path)
+            plt.close(fig)
+            written.append(path)
     return written
 
 
@@ -543,12 +580,7 @@ so the numbers need not agree.
 
 ## Figures
 
-![returns](returns.png)
-{"![evaluation returns](eval_returns.png)" if (out / "eval_returns.png").is_file() else ""}
-![max KL](kl_max.png)
-![upper clipping range](clip_upper_mean.png)
-![entropy](entropy.png)
-{chr(10).join(f"![{q.stem}]({q.name})" for q in _stat_figures(out))}
+{chr(10).join(f"![{q.stem}]({q.name})" for q in _figures(out, runs))}
 """
     notes = out / "NOTES.md"  # hand-written observations survive regeneration
     if notes.is_file():
@@ -569,10 +601,19 @@ def _split_conclusion(notes: str) -> tuple[str, str]:
     return ("\n".join(conclusion), body)
 
 
-def _stat_figures(out: Path) -> list[Path]:
-    return sorted(out.glob("performance_profile_*.png")) + sorted(
-        out.glob("probability_of_improvement_*.png")
-    )
+def _figures(out: Path, runs: list[dict]) -> list[Path]:
+    """The curves (returns, evaluation returns, maximal KL, clipping range, entropy),
+    then the statistics' figures, each protocol's in turn."""
+    stems = ("returns", "eval_returns", "kl_max", "clip_upper_mean", "entropy")
+    # the paper's protocol, the sweep's main result, first
+    protocols = sorted({r.get("protocol", "modern") for r in runs}, key=lambda p: p != "paper")
+    curves = [out / f"{stem}_{protocol}.png" for protocol in protocols for stem in stems]
+    stats = [
+        out / f"{kind}_{protocol}.png"
+        for protocol in protocols
+        for kind in ("probability_of_improvement", "performance_profile")
+    ]
+    return [q for q in curves + stats if q.is_file()]
 
 
 def report(runs_dir, out_dir, copy_metrics: bool = False, command: str | None = None) -> list[dict]:
