@@ -223,3 +223,18 @@ def test_the_exact_bounds_are_compared_with_the_released_ones():
     table = report.statistics_table(stats)
     assert "| paper | hopper | 6 / 6 |" in table and "| paper | swimmer | 6 / 5 |" in table
     assert "| paper | all (hopper, swimmer), PPO-normalised | |" in table
+
+
+def test_the_performance_profile_is_the_same_on_every_regeneration(tmp_path):
+    """rliable's bootstrap reads numpy's global generator: seeded, the committed figure
+    does not change when the report is run again on the same runs."""
+    from torchrl_trgppo.experiments.statistics import plot_statistics
+
+    rng = np.random.default_rng(3)
+    stats = {"paper": {"_matrices": {"ppo": rng.normal(1, 0.2, (6, 2)),
+                                     "trgppo": rng.normal(1.1, 0.2, (6, 2))},
+                       "probability_of_improvement": {}, "aggregate": {}}}  # fmt: skip
+    first = [p.read_bytes() for p in plot_statistics(stats, tmp_path)]
+    np.random.seed(123)  # noqa: NPY002 (whatever state the caller left)
+    again = [p.read_bytes() for p in plot_statistics(stats, tmp_path)]
+    assert first and first == again

@@ -243,7 +243,14 @@ def plot_statistics(stats: dict, out: Path) -> list[Path]:
         matrices = s.get("_matrices") or {}
         if matrices:
             taus = np.linspace(-0.5, 2.0, 51)
-            profiles, cis = rly.create_performance_profile(matrices, taus, reps=500)
+            # rliable's bootstrap draws from numpy's global generator: seeded per
+            # protocol, so the committed figure is the same on every regeneration
+            saved = np.random.get_state()  # noqa: NPY002
+            np.random.seed(zlib.crc32(f"profile/{protocol}".encode()))  # noqa: NPY002
+            try:
+                profiles, cis = rly.create_performance_profile(matrices, taus, reps=500)
+            finally:
+                np.random.set_state(saved)  # noqa: NPY002
             fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
             plot_utils.plot_performance_profiles(
                 profiles, taus, performance_profile_cis=cis, ax=ax,
