@@ -238,3 +238,24 @@ def test_the_performance_profile_is_the_same_on_every_regeneration(tmp_path):
     np.random.seed(123)  # noqa: NPY002 (whatever state the caller left)
     again = [p.read_bytes() for p in plot_statistics(stats, tmp_path)]
     assert first and first == again
+
+
+def test_the_aggregate_takes_the_first_seeds_of_a_task_with_more():
+    """Over tasks every algorithm contributes as many runs per task as its smallest cell:
+    on a task with more, the runs of the lowest seeds, not its lowest scores (with the
+    lowest scores, PPO's own normalised mean fell below the 1 it is defined to be)."""
+    from torchrl_trgppo.experiments.statistics import rliable_statistics
+
+    def cell(env, algo, values):
+        return [{"protocol": "paper", "env": env, "algo": algo, "seed": k,
+                 "avg_return_last40": float(v)} for k, v in enumerate(values)]  # fmt: skip
+
+    # Hopper: 10 seeds around 2000, then 5 far lower; Swimmer: 10 seeds
+    hopper = [2000 + 10 * k for k in range(10)] + [500] * 5
+    runs = cell("hopper", "ppo", hopper) + cell("swimmer", "ppo", [100 + k for k in range(10)])
+    ids = {"hopper": "Hopper-v5", "swimmer": "Swimmer-v5"}
+    s = rliable_statistics(runs, ids, reps=200)["paper"]
+    norm = s["normalisation"]["hopper"]
+    first = (np.array(hopper[:10]) - norm["random"]) / (norm["ppo"] - norm["random"])
+    expected = (first.mean() + 1.0) / 2  # Swimmer's ten runs average to exactly 1
+    assert s["aggregate"]["ppo"]["normalised_mean"][0] == pytest.approx(expected)

@@ -53,13 +53,24 @@ def random_policy_return(env_id: str, episodes: int = 20, seed: int = 0) -> floa
 
 
 def _normalised(runs, protocol: str, norm: dict, algo: str, tasks: list, n: int) -> np.ndarray:
-    """``[n, len(tasks)]``: the first ``n`` runs' scores per task, normalised by the random
-    policy's (0) and PPO's mean (1)."""
+    """``[n, len(tasks)]``: per task the scores of the ``n`` runs with the lowest seeds
+    (not the lowest scores: a task with more seeds than the others must not lend the
+    aggregate its worst runs), normalised by the random policy's (0) and PPO's mean (1)."""
     return np.stack([
-        (_scores(runs, protocol, e, algo)[:n] - norm[e]["random"])
+        (_scores_by_seed(runs, protocol, e, algo)[:n] - norm[e]["random"])
         / (norm[e]["ppo"] - norm[e]["random"])
         for e in tasks
     ], axis=1)  # fmt: skip
+
+
+def _scores_by_seed(runs, protocol, env, algo) -> np.ndarray:
+    mine = sorted(
+        (r for r in runs
+         if r.get("protocol", "modern") == protocol and r["env"] == env and r["algo"] == algo
+         and r["avg_return_last40"] is not None and np.isfinite(r["avg_return_last40"])),
+        key=lambda r: r["seed"],
+    )  # fmt: skip
+    return np.array([r["avg_return_last40"] for r in mine], dtype=float)
 
 
 def _estimates(cell: tuple, *args, **kwargs):
