@@ -339,21 +339,29 @@ class TorchRLCollector:
     def _build(self):
         from torchrl.collectors import Collector, MultiSyncCollector
         from torchrl.envs import SerialEnv
+        from torchrl.weight_update import SharedMemWeightSyncScheme
 
         if self.workers == 0:
             envs = self._local
             env = envs[0] if len(envs) == 1 else SerialEnv(len(envs), [lambda e=e: e for e in envs])
             env.set_seed(self._seed)
+            # the envs are built whole here; a feed-forward actor needs no primer
             return Collector(
-                env, self.actor, frames_per_batch=self.frames_per_batch, total_frames=-1
-            )
+                env, self.actor, frames_per_batch=self.frames_per_batch, total_frames=-1,
+                auto_register_policy_transforms=False,
+            )  # fmt: skip
         fns = [
             functools.partial(make_torchrl_env, self.spec, self._seed + 1000 * w)
             for w in range(self.workers)
         ]
+        # workers read the shared weights in place; they collect only when the next
+        # batch is asked for, after the update, so no step can see half an update
+        # (TorchRL 0.16 makes atomic copies the default, which would need
+        # update_policy_weights_() after every update)
         return MultiSyncCollector(
             fns, self.actor, frames_per_batch=self.frames_per_batch, total_frames=-1,
-            cat_results="stack",
+            cat_results="stack", auto_register_policy_transforms=False,
+            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=False)},
         )  # fmt: skip
 
     def __iter__(self):
