@@ -23,10 +23,10 @@ TIMING = {"fps", "time_s", "collect_s", "prepare_s", "update_s"}
 COMMITTED = sorted(RESULTS.glob("hopper/*/seed0/metrics.csv"))
 
 
-# The committed runs predate the corrected delta rule: they matched PPO's LOWER ratio at
-# the mode (trgppo), and trgppo_isotropic used the released code's formula on that side.
+# trgppo_isotropic's committed run predates the corrected delta rule: it used the released
+# code's formula on PPO's LOWER ratio at the mode. (The Hopper ppo and trgppo runs were
+# remade with today's defaults, seed 0 of a num_seeds=10 process.)
 MADE_WITH = {
-    "trgppo": ["algo.delta_side=lower"],
     "trgppo_isotropic": [
         f"algo.delta={gaussian_delta_from_epsilon(0.2, 3, 'lower', rule='reference')!r}"
     ],
