@@ -97,13 +97,8 @@ def _interval(point, ci, reps_note=None) -> list[float]:
 
 
 def _scores(runs, protocol, env, algo) -> np.ndarray:
-    vals = [
-        r["avg_return_last40"]
-        for r in runs
-        if r.get("protocol", "modern") == protocol and r["env"] == env and r["algo"] == algo
-    ]
     # sorted: the bootstrap's draws then pick the same runs whatever order they came in
-    return np.sort([v for v in vals if v is not None and np.isfinite(v)]).astype(float)
+    return np.sort(_scores_by_seed(runs, protocol, env, algo))
 
 
 def rliable_statistics(runs: list[dict], env_ids: dict[str, str], reps: int = 2000,
