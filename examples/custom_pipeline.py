@@ -85,7 +85,12 @@ def train(
     torch.manual_seed(seed)
     env = make_env(env_name, seed)
     actor, critic = make_actor_critic(env)
-    collector = Collector(env, actor, frames_per_batch=frames_per_batch, total_frames=frames)
+    # a feed-forward actor needs no InitTracker or primer (TorchRL 0.15 warns for any
+    # policy unless told whether to add them)
+    collector = Collector(
+        env, actor, frames_per_batch=frames_per_batch, total_frames=frames,
+        auto_register_policy_transforms=False,
+    )  # fmt: skip
     advantage = GAE(gamma=0.99, lmbda=0.95, value_network=critic, average_gae=True)
     kl_to_clip = KLToClip(actor, delta=delta, clip_epsilon=0.2)
     buffer = ReplayBuffer(
