@@ -341,10 +341,11 @@ def test_gaussian_steps_table(method):
                 assert err < 1e-9, (method, delta, d, steps, err)
 
 
-def test_gaussian_start_is_third_order():
-    """The solver's start inverts the KL series to third order in the odds: its error
-    falls as delta^(3/2) (the second-order start's as delta^(1/2)), on both sides, for
-    spread-out and for one-coordinate z. Fails if a coefficient of the series is off."""
+def test_gaussian_start_is_fourth_order():
+    """The solver's start inverts the KL series to fourth order in the odds: its error
+    falls as delta^2 (the third-order start's as delta^(3/2), the second-order's as
+    delta^(1/2)), on each side, for spread-out and for one-coordinate z. Fails if a
+    coefficient of the series is off or a term is dropped."""
     c = kl2clip._constants(torch.float64, "cpu")
     z2 = _hard_z(6, seed=3)[:400].pow(2)
     z2 = torch.cat([z2, torch.tensor([[25.0, 0, 0, 0, 0, 0], [1e4, 1e-3, 0, 0, 0, 0]])])
@@ -356,9 +357,11 @@ def test_gaussian_start_is_third_order():
         ends, _ = kl2clip._family_ends(p_low, c)
         eta = kl2clip._gaussian_start(z2, dl, ends, c.sides.view(2, 1, 1), c).squeeze(-1)
         odds = root.abs() / (ends.squeeze(-1) - root.abs())
-        errors.append((eta - odds.log()).abs().max().item())
-    assert errors[0] < 1e-5, errors
-    assert errors[0] / errors[1] > 300, errors  # delta / 100 -> error / 1000
+        err = (eta - odds.log()).abs()
+        # lower side, upper side, the one-coordinate rows
+        errors.append(torch.stack([err[0].max(), err[1].max(), err[:, -2:].max()]))
+    assert (errors[0] < 1e-7).all(), errors
+    assert (errors[0] / errors[1] > 3000).all(), errors  # delta / 100 -> error / 10^4
 
 
 def test_gaussian_bounds_do_not_depend_on_the_batch_layout():
@@ -999,11 +1002,11 @@ def test_the_constants_cache_holds_each_dtype_and_device_apart():
         assert (float(c.one), float(c.half), float(c.two), float(c.four)) == (1.0, 0.5, 2.0, 4.0)
         assert c.sides.tolist() == [-1.0, 1.0] and c.tiny == torch.finfo(dtype).tiny
     offsets, signs = c64.start_coefficients(6, 2)
-    assert signs.shape == offsets.shape == (3, 1, 1) and signs.dtype == torch.float64
-    assert signs.flatten().tolist() == [1.0, -4 / 3, 1.5]
-    assert offsets.flatten().tolist() == [6.0, 6 * 4 / 3, 9.0]
+    assert signs.shape == offsets.shape == (4, 1, 1) and signs.dtype == torch.float64
+    assert signs.flatten().tolist() == [1.0, -4 / 3, 1.5, -1.6]
+    assert offsets.flatten().tolist() == [6.0, 6 * 4 / 3, 9.0, 6 * 1.6]
     assert c64.start_coefficients(6, 2)[0] is offsets  # cached
-    assert c64.start_coefficients(3, 1)[0].shape == (3, 1)
+    assert c64.start_coefficients(3, 1)[0].shape == (4, 1)
     assert cmeta.start_coefficients(2, 1)[1].device.type == "meta"
     # and the bounds computed from a cleared cache are the bounds
     z = _hard_z(3, seed=0)

@@ -57,14 +57,15 @@ _DISCRETE_NEWTON_STEPS = 6
 # reductions), known on the host: (largest delta, steps). Each row brings the log bound
 # within 1e-9 (relative) of the converged one for any z, |z| up to 1e6 and d up to 100
 # (tests/test_kl2clip.py::test_gaussian_steps_table); a tensor delta gets the last row.
-# At 64-sample minibatches every step is dispatch cost: from the third-order start the
-# deltas that delta="auto" gives at eps = 0.2 (0.0003-0.038 for d = 100 to 1) take two,
-# or one up to 0.001 (d >= 35 there; 1.6e-10 at worst; at 0.0054, d = 6's, it is 5e-8).
+# At 64-sample minibatches every step is dispatch cost: from the fourth-order start the
+# deltas that delta="auto" gives at eps = 0.2 (0.0003-0.038 for d = 100 to 1) take one
+# up to 0.006 (d >= 6 there; 6e-10 at worst, 2e-9 at 0.008) and two above; a tensor eps
+# at d = 6 (its rule's bound, 0.087) takes two.
 _MAX_GAUSSIAN_DELTA = 10.0
 _GAUSSIAN_STEPS = (
-    (0.001, 1),
-    (0.04, 2),
-    (0.3, 3),
+    (0.006, 1),
+    (0.1, 2),
+    (0.5, 3),
     (1.0, 4),
     (2.0, 5),
     (5.0, 7),
@@ -412,11 +413,11 @@ class _Constants:
         self._start: dict = {}
 
     def start_coefficients(self, d: int, ndim: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(offsets, signs)`` of :func:`_gaussian_start`'s series, ``[3, 1, ...]``."""
+        """``(offsets, signs)`` of :func:`_gaussian_start`'s series, ``[4, 1, ...]``."""
         key = (d, ndim)
         if key not in self._start:
-            signs = torch.tensor([1.0, -4 / 3, 1.5], dtype=self._dtype, device=self._device)
-            signs = signs.view(3, *([1] * ndim))
+            signs = torch.tensor([1.0, -4 / 3, 1.5, -1.6], dtype=self._dtype, device=self._device)
+            signs = signs.view(4, *([1] * ndim))
             self._start[key] = (signs.abs() * d, signs)
         return self._start[key]
 
@@ -548,39 +549,56 @@ def _family_roots(
 def _gaussian_start(
     z2: torch.Tensor, delta: torch.Tensor, ends: torch.Tensor, signs: torch.Tensor, c
 ) -> torch.Tensor:
-    """Starting ``eta`` of the exact family: its root to third order in the odds.
+    """Starting ``eta`` of the exact family: its root to fourth order in the odds.
 
     ``2 KL = sum_n (n-1)/n tau^n (d + (-1)^n S_2n)``, ``S_k = sum_i z_i^k`` (the series
     of both brackets of :func:`_gaussian_kl2_and_slope`). In the odds
-    ``u = |tau| / (p - |tau|) = e^eta`` of a side it inverts to
-    ``u = u0 + (u0^2 - s k3 / 2 u0) + (u0^3 - s k3 u0^2 + (5/8 k3^2 - k4 / 2) u0)``, with
+    ``u = |tau| / (p - |tau|) = e^eta`` of a side it inverts to ``u = u0 h``,
+    ``h = c0 + c1 u0 + c2 u0^2 + u0^3`` with
+
+    * ``c2 = 1 - 3/2 s k3``,
+    * ``c1 = 1 + 3/2 k3^2 - k4 - s k3``,
+    * ``c0 = 1 + 5/8 k3^2 - k4/2 - s (k3/2 + k3^3 - 3/2 k3 k4 + k5/2)``,
+
     ``s`` the side's sign, ``q = sqrt(4 delta / (d + S4))``, ``u0 = q / p``,
-    ``k3 = 4/3 q (d - S6) / (d + S4)`` and ``k4 = 3/2 q^2 (d + S8) / (d + S4)``. Where
-    one coordinate dominates below it is the Lambert-W series of
-    ``u - log(1 + u) = 2 delta``, ``u = q + q^2/3 + q^3/36``. From it two Newton steps
-    reach 1e-10 up to delta = 0.04, where the second-order start ``u0`` needs three: a
-    step costs more than this start. The factor ``u / u0`` is bounded to ``[1/4, 4]``
-    for the large deltas where the series does not hold (Newton then takes more steps).
+    ``k3 = 4/3 q (d - S6) / (d + S4)``, ``k4 = 3/2 q^2 (d + S8) / (d + S4)`` and
+    ``k5 = 8/5 q^3 (d - S10) / (d + S4)`` (each term of ``h`` is of its order in
+    ``sqrt(delta)``; the error of ``eta`` falls as ``delta^2``). Where one coordinate
+    dominates below it is the Lambert-W series of ``u - log(1 + u) = 2 delta``,
+    ``u = q + q^2/3 + q^3/36 - q^4/270``. From it
+    one Newton step reaches 1e-9 up to delta = 0.006 and two up to 0.1, where the
+    third-order start reached 0.001 and 0.04: the start's extra terms are products, a
+    step is a dozen ops with logarithms. ``h`` is bounded to ``[1/4, 4]`` for the large
+    deltas where the series does not hold (Newton then takes more steps).
     """
-    if z2.dtype != torch.float64:  # keep z^8 finite in float32: a start needs no tails
+    if z2.dtype != torch.float64:  # keep z^10 finite in float32: a start needs no tails
         z2 = z2.clamp(max=_START_MAX_Z2)
     # products, not pow: a tensor exponent costs 30 us here, a product 1.6 us
     z4 = z2 * z2
-    sums = torch.stack([z4, z4 * z2, z4 * z4]).sum(-1, keepdim=True)  # S4, S6, S8
-    offsets, signs3 = c.start_coefficients(z2.shape[-1], z2.ndim)
-    # (d + S4, 4/3 (d - S6), 3/2 (d + S8)), each [*batch, 1]
-    den, n3, n4 = torch.addcmul(offsets, sums, signs3).unbind(0)
+    z8 = z4 * z4
+    sums = torch.stack([z4, z4 * z2, z8, z8 * z2]).sum(-1, keepdim=True)  # S4 ... S10
+    offsets, signs4 = c.start_coefficients(z2.shape[-1], z2.ndim)
+    # (d + S4, 4/3 (d - S6), 3/2 (d + S8), 8/5 (d - S10)), each [*batch, 1]
+    den, n3, n4, n5 = torch.addcmul(offsets, sums, signs4).unbind(0)
     if delta.ndim:
         delta = delta.unsqueeze(-1)
     q2 = delta * c.four / den
     q = q2.sqrt()
-    k3 = n3 / den * q
-    k4 = n4 / den * q2
-    base = torch.addcmul(torch.add(c.one, k4, alpha=-0.5), k3, k3, value=0.625)
-    sk3 = signs * k3
-    u0 = q / ends  # [2, *batch, 1]
-    h = torch.addcmul(base, u0, (u0 - sk3).add_(c.one))
-    h = torch.add(h, sk3, alpha=-0.5).clamp_(0.25, 4.0)
+    g = q / den
+    k3 = n3 * g
+    k4 = n4 * g * q
+    k5 = n5 * g * q2
+    k3sq = k3 * k3
+    e0 = torch.add(c.one, k3sq, alpha=0.625).sub_(k4, alpha=0.5)
+    e1 = torch.add(c.one, k3sq, alpha=1.5).sub_(k4)
+    # 2 (k3/2 + k3^3 - 3/2 k3 k4 + k5/2), the odd part of c0 over -s/2
+    odd0 = torch.addcmul(k5, k3, (k3sq + c.half).sub_(k4, alpha=1.5), value=2.0)
+    c0 = torch.addcmul(e0, signs, odd0, value=-0.5)  # [2, *batch, 1]
+    c1 = torch.addcmul(e1, signs, k3, value=-1.0)
+    c2 = torch.addcmul(c.one, signs, k3, value=-1.5)
+    u0 = q / ends
+    h = torch.addcmul(c1, u0, u0 + c2)
+    h = torch.addcmul(c0, u0, h).clamp_(0.25, 4.0)
     return torch.log(u0 * h)
 
 
