@@ -1,10 +1,14 @@
-# protocol=modern, 3 seeds (an earlier session):
-python examples/train.py -m hydra/launcher=cores seed=0,1,2 env=hopper,walker2d,halfcheetah \
-    algo=ppo,trgppo progress=false logger=none hydra.sweep.dir=runs/mujoco
+# protocol=modern (the default), 10 seeds per process (issue 14's repeat; Hopper's one
+# trgppo_isotropic run is left from an earlier session's 3-seed sweep):
+python examples/train.py -m protocol=modern env=hopper,walker2d,halfcheetah algo=ppo,trgppo \
+    num_seeds=10 seed=0 progress=false hydra.sweep.dir=runs/sweep14
 # protocol=paper, 10 seeds per process (issue 14's sweep; one process per cell, a core each;
 # a cell that stopped resumes with resume=true hydra.run.dir=<its seeds0-9 folder>):
 python examples/train.py -m protocol=paper env=hopper,walker2d,halfcheetah,swimmer,reacher \
     algo=ppo,trgppo_paper,trgppo num_seeds=10 seed=0 progress=false hydra.sweep.dir=runs/sweep14
+# raised to 15 seeds (seeds 10-14):
+python examples/train.py -m protocol=paper env=hopper,walker2d,halfcheetah \
+    algo=ppo,trgppo_paper num_seeds=5 seed=10 progress=false hydra.sweep.dir=runs/sweep14
 # the paper's third column; then TorchRL's own beta rule, whose runs (named ppo_penalty in
 # their summary.json) are committed under <env>/ppo_penalty_minibatch/:
 python examples/train.py -m protocol=paper env=hopper,walker2d,halfcheetah,swimmer,reacher \
