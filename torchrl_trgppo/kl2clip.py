@@ -565,11 +565,11 @@ def _gaussian_start(
     ``k5 = 8/5 q^3 (d - S10) / (d + S4)`` (each term of ``h`` is of its order in
     ``sqrt(delta)``; the error of ``eta`` falls as ``delta^2``). Where one coordinate
     dominates below it is the Lambert-W series of ``u - log(1 + u) = 2 delta``,
-    ``u = q + q^2/3 + q^3/36 - q^4/270``. From it
-    one Newton step reaches 1e-9 up to delta = 0.006 and two up to 0.1, where the
-    third-order start reached 0.001 and 0.04: the start's extra terms are products, a
-    step is a dozen ops with logarithms. ``h`` is bounded to ``[1/4, 4]`` for the large
-    deltas where the series does not hold (Newton then takes more steps).
+    ``u = q + q^2/3 + q^3/36 - q^4/270``. From it one Newton step reaches 1e-9 up to
+    delta = 0.006 and two up to 0.1, where the third-order start reached 0.001 and 0.04:
+    the start's extra terms are products, a step is a dozen ops with logarithms. ``h`` is
+    bounded to ``[1/4, 4]`` for the large deltas where the series does not hold (Newton
+    then takes more steps).
     """
     if z2.dtype != torch.float64:  # keep z^10 finite in float32: a start needs no tails
         z2 = z2.clamp(max=_START_MAX_Z2)
