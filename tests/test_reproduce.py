@@ -16,21 +16,10 @@ from hydra import compose, initialize_config_dir
 
 from torchrl_trgppo.experiments.cli import CONFIG_DIR
 from torchrl_trgppo.experiments.trainer import Trainer
-from torchrl_trgppo.kl2clip import gaussian_delta_from_epsilon
 
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "mujoco"
 TIMING = {"fps", "time_s", "collect_s", "prepare_s", "update_s"}
 COMMITTED = sorted(RESULTS.glob("hopper/*/seed0/metrics.csv"))
-
-
-# trgppo_isotropic's committed run predates the corrected delta rule: it used the released
-# code's formula on PPO's LOWER ratio at the mode. (The Hopper ppo and trgppo runs were
-# remade with today's defaults, seed 0 of a num_seeds=10 process.)
-MADE_WITH = {
-    "trgppo_isotropic": [
-        f"algo.delta={gaussian_delta_from_epsilon(0.2, 3, 'lower', rule='reference')!r}"
-    ],
-}
 
 
 @pytest.mark.skipif(not COMMITTED, reason="no committed hopper seed-0 runs")
@@ -39,8 +28,7 @@ def test_committed_seed0_first_rows(tmp_path, path):
     algo = path.parts[-3]
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
         cfg = compose("config", overrides=["env=hopper", f"algo={algo}", "seed=0",
-                                           "stop_at_frames=4096", "logger=none",
-                                           *MADE_WITH.get(algo, [])])  # fmt: skip
+                                           "stop_at_frames=4096", "logger=none"])  # fmt: skip
     Trainer(cfg, tmp_path).run(progress=False)
     with open(tmp_path / "metrics.csv") as f:
         ours = list(csv.DictReader(f))

@@ -1,7 +1,9 @@
-# protocol=modern (the default), 10 seeds per process (issue 14's repeat; Hopper's one
-# trgppo_isotropic run is left from an earlier session's 3-seed sweep):
+# protocol=modern (the default), 10 seeds per process (issue 14's repeat), and the paper
+# text's isotropic reduction on Hopper (two processes of 5 seeds, a core each):
 python examples/train.py -m protocol=modern env=hopper,walker2d,halfcheetah algo=ppo,trgppo \
     num_seeds=10 seed=0 progress=false hydra.sweep.dir=runs/sweep14
+python examples/train.py -m hydra/launcher=cores protocol=modern env=hopper \
+    algo=trgppo_isotropic num_seeds=5 seed=0,5 progress=false hydra.sweep.dir=runs/sweep14
 # protocol=paper, 10 seeds per process (issue 14's sweep; one process per cell, a core each;
 # a cell that stopped resumes with resume=true hydra.run.dir=<its seeds0-9 folder>):
 python examples/train.py -m protocol=paper env=hopper,walker2d,halfcheetah,swimmer,reacher \
