@@ -8,7 +8,9 @@ Times, in one process and interleaved:
 * the PPO update of that batch: 10 epochs x 32 minibatches of 64, ``ClipPPOLoss`` forward
   and backward and an Adam step, TanhNormal actor and critic of two 64-unit tanh layers.
 
-Prints the ratios. Run: ``python benchmarks/bench_kl2clip.py [--repeats 5]``.
+Prints the ratios, and checks that the two solvers agree (to 1e-6 relative on the log
+bounds) before it times them. Run: ``python benchmarks/bench_kl2clip.py [--repeats 5]``;
+``--quick`` (256 samples, one repeat, a few seconds) is what ``.ci/run`` runs.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from torch import nn
 from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 
-from torchrl_trgppo.kl2clip import discrete_log_bounds, gaussian_log_bounds
+from torchrl_trgppo.kl2clip import discrete_log_bounds, gaussian_family_kl, gaussian_log_bounds
 
 OBS, ACT, BATCH, EPOCHS, MINIBATCH = 17, 6, 2048, 10, 64
 
@@ -72,39 +74,50 @@ def ppo_update(loss, optim, td):
 
 
 def bounds(z, log_prob, delta):
-    gaussian_log_bounds(z, delta)
-    discrete_log_bounds(log_prob, delta)
+    return gaussian_log_bounds(z, delta), discrete_log_bounds(log_prob, delta)
+
+
+def family_log_ratio(tau, z2):
+    """The log ratio along the optimal family (``gaussian_log_bounds``' formula)."""
+    t = tau.unsqueeze(-1)
+    per_dim = -0.5 * torch.log((1 - t) * (1 + t * z2)) + 0.5 * z2 * t * (1 + z2) / (1 + t * z2)
+    return per_dim.sum(-1)
 
 
 def bisection_bounds(z, log_prob, delta, steps=200):
-    """Plain float64 bisection on the same equations, for comparison."""
-    from torchrl_trgppo.kl2clip import _gaussian_family_log_ratio, _gaussian_kl_and_grad
-
-    z2 = (z.double()) ** 2
+    """Plain float64 bisection on the same equations, for comparison; the log bounds."""
+    z = z.double()
+    z2 = z * z
     m = z2.amax(-1)
+    gaussian = []
+    # tau in (0, 1) for the upper root, (-1 / max z^2, 0) for the lower; KL grows away from 0
     for lo, hi in ((torch.zeros_like(m), torch.ones_like(m)), (-1 / m, torch.zeros_like(m))):
-        lo = lo.clone()
-        hi = hi.clone()
+        inner, outer = (lo, hi) if bool((hi > 0).all()) else (hi, lo)
         for _ in range(steps):
-            mid = 0.5 * (lo + hi)
-            kl, _ = _gaussian_kl_and_grad(mid, z2)
-            up = (kl > delta) == (mid > 0)
-            hi = torch.where(up & (mid > 0), mid, hi)
-            lo = torch.where(~up & (mid > 0), mid, lo)
-            lo = torch.where(up & (mid <= 0), mid, lo)
-            hi = torch.where(~up & (mid <= 0), mid, hi)
-        _gaussian_family_log_ratio(0.5 * (lo + hi), z2)
+            mid = 0.5 * (inner + outer)
+            beyond = gaussian_family_kl(mid, z) > delta
+            outer = torch.where(beyond, mid, outer)
+            inner = torch.where(beyond, inner, mid)
+        gaussian.append(family_log_ratio(0.5 * (inner + outer), z2))
+    discrete = []
     p = log_prob.double().exp()
-    for lo, hi in ((torch.zeros_like(p), p), (p, torch.ones_like(p))):
-        lo, hi = lo.clone(), hi.clone()
+    for inner, outer in ((p, torch.zeros_like(p)), (p, torch.ones_like(p))):
         for _ in range(steps):
-            q = 0.5 * (lo + hi)
+            q = 0.5 * (inner + outer)
             kl = p * (p / q).log() + (1 - p) * ((1 - p) / (1 - q)).log()
-            go_out = kl > delta
-            if bool((lo == 0).all()):
-                lo, hi = torch.where(go_out, q, lo), torch.where(go_out, hi, q)
-            else:
-                hi, lo = torch.where(go_out, q, hi), torch.where(go_out, lo, q)
+            beyond = kl > delta
+            outer = torch.where(beyond, q, outer)
+            inner = torch.where(beyond, inner, q)
+        discrete.append((0.5 * (inner + outer)).log() - p.log())
+    return (gaussian[1], gaussian[0]), (discrete[0], discrete[1])
+
+
+def check_agreement(z, log_prob, delta) -> None:
+    """The Newton bounds equal the bisection's (the timing compares like with like)."""
+    newton, bisected = bounds(z, log_prob, delta), bisection_bounds(z, log_prob, delta)
+    for name, ours, theirs in zip(("gaussian", "discrete"), newton, bisected):
+        for a, b in zip(ours, theirs):
+            torch.testing.assert_close(a.double(), b, rtol=1e-6, atol=1e-9, msg=name)
 
 
 def timed(fn, *args, n=1):
@@ -118,7 +131,11 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--quick", action="store_true", help="tiny sizes, a few seconds (CI)")
     args = parser.parse_args()
+    global BATCH
+    if args.quick:
+        BATCH, args.repeats = 256, 1
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -128,17 +145,18 @@ def main():
     z = torch.randn(BATCH, ACT) * 1.5
     log_prob = torch.rand(BATCH).clamp_min(1e-6).log()
     delta = 0.02
+    check_agreement(z, log_prob, delta)
     # warm-up
     bounds(z, log_prob, delta)
     ppo_update(loss, optim, td)
     t_bounds, t_bisect, t_update = [], [], []
     for _ in range(args.repeats):
-        t_bounds.append(timed(bounds, z, log_prob, delta, n=20))
+        t_bounds.append(timed(bounds, z, log_prob, delta, n=2 if args.quick else 20))
         t_bisect.append(timed(bisection_bounds, z, log_prob, delta))
         t_update.append(timed(ppo_update, loss, optim, td))
     b, s, u = (statistics.median(t) for t in (t_bounds, t_bisect, t_update))
     print(f"threads: {torch.get_num_threads()}, repeats: {args.repeats} (medians)")
-    print(f"PPO update of one batch (10x32 minibatches): {u * 1e3:8.1f} ms")
+    print(f"PPO update of one batch (10x{BATCH // MINIBATCH} minibatches): {u * 1e3:8.1f} ms")
     print(f"TRGPPO bounds, safeguarded Newton:           {b * 1e3:8.2f} ms  ratio {b / u:.2%}")
     print(f"same bounds, 200-step float64 bisection:      {s * 1e3:8.2f} ms  ratio {s / u:.2%}")
     print(f"speed-up of the Newton solver over bisection: {s / b:.1f}x")

@@ -17,12 +17,16 @@ Repeated over ``--repeats`` batches (collection seeds); mean and spread are prin
     python benchmarks/bench_kl_one_update.py RUN_DIR [RUN_DIR ...] [--repeats 5]
 
 A RUN_DIR is a finished run of ``examples/train.py algo=ppo`` (its ``.hydra/config.yaml``
-and ``checkpoint.pt``); the run directory is only read.
+and ``checkpoint.pt``); the run directory is only read. ``--quick`` (what ``.ci/run``
+runs) first trains a tiny PPO run of its own in a temporary folder (Hopper, 1024
+frames) and measures one batch from it, a few seconds of work after start-up.
 """
 
 from __future__ import annotations
 
 import argparse
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -68,27 +72,51 @@ def one_update(run_dir: Path, algo: str, extra: dict, seed: int) -> dict[str, fl
         data = trainer.prepare(next(iter(trainer.collector)))
         old = old_distribution(trainer.actor, data)
         torch.manual_seed(seed + 1)  # the same minibatch permutations for every algorithm
-        trainer._update(data)
-        stats = trainer._policy_stats(data, old)
+        trainer.update(data)
+        stats = trainer.policy_stats(data, old)
+        stats = {k: float(v.reshape(-1)[0]) for k, v in stats.items()}
         trainer.collector.shutdown()
     return stats
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("runs", nargs="+", type=Path, help="finished PPO run directories")
+    parser.add_argument("runs", nargs="*", type=Path, help="finished PPO run directories")
     parser.add_argument("--repeats", type=int, default=5, help="batches (collection seeds)")
+    parser.add_argument(
+        "--quick", action="store_true", help="train a tiny PPO run and measure it (CI)"
+    )
     args = parser.parse_args(argv)
+    if not args.runs and not args.quick:
+        parser.error("give at least one RUN_DIR, or --quick")
     torch.set_num_threads(1)
-    for run_dir in args.runs:
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.quick:
+            args.runs, args.repeats = [tiny_ppo_run(Path(tmp) / "ppo")], 1
+        measure(args.runs, args.repeats)
+
+
+def tiny_ppo_run(run_dir: Path) -> Path:
+    """A finished PPO run of 1024 Hopper frames (batches of 512), for ``--quick``."""
+    cmd = [
+        sys.executable, str(ROOT / "examples" / "train.py"), "env=hopper", "algo=ppo",
+        "total_frames=1024", "ppo.frames_per_batch=512", "ppo.epochs=2", "eval.every=0",
+        "progress=false", "logger=none", f"hydra.run.dir={run_dir}",
+    ]  # fmt: skip
+    subprocess.run(cmd, cwd=ROOT, check=True)
+    return run_dir
+
+
+def measure(runs: list[Path], repeats: int) -> None:
+    for run_dir in runs:
         cfg = OmegaConf.load(run_dir / ".hydra" / "config.yaml")
         frames = int(load_checkpoint(run_dir / "checkpoint.pt")["frames"])
         print(
             f"\n## {cfg.env.id}, protocol={cfg.protocol.name}, PPO checkpoint at {frames} "
-            f"frames ({run_dir}), {args.repeats} batches"
+            f"frames ({run_dir}), {repeats} batches"
         )
         results = {name: [] for name, _, _ in VARIANTS}
-        for r in range(args.repeats):
+        for r in range(repeats):
             for name, algo, extra in VARIANTS:
                 results[name].append(one_update(run_dir, algo, extra, seed=100 + r))
         ppo_kl = np.array([s["kl_max"] for s in results["ppo"]])

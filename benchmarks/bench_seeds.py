@@ -15,6 +15,9 @@ comparison of this project's ``GymCollector`` against TorchRL's ``Collector`` ov
 ``SerialEnv`` of the same N environments, with the same stacked actor.
 
     python benchmarks/bench_seeds.py --frames 40960 --seeds 10 --repeats 2
+
+``--quick`` (what ``.ci/run`` runs): 2 seeds, two batches of 512 frames each, one round,
+64 collection steps; it checks that the script runs, its ratios mean nothing.
 """
 
 from __future__ import annotations
@@ -35,11 +38,13 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from bench_throughput import SB3_SCRIPT, timed  # noqa: E402
 
 
-def train_cmd(algo: str, frames: int, seeds: int, run_dir: Path) -> list[str]:
+def train_cmd(
+    algo: str, frames: int, seeds: int, run_dir: Path, extra: tuple = ()
+) -> list[str]:
     return [sys.executable, str(ROOT / "examples" / "train.py"), "env=halfcheetah",
             f"algo={algo}", f"total_frames={frames}", f"num_seeds={seeds}", "threads=1",
             "logger=none", "progress=false", "eval.every=0",
-            f"hydra.run.dir={run_dir}"]  # fmt: skip
+            f"hydra.run.dir={run_dir}", *extra]  # fmt: skip
 
 
 def time_split(run_dir: Path) -> dict[str, float]:
@@ -112,7 +117,12 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--algo", default="trgppo")
     parser.add_argument("--no-sb3", action="store_true")
+    parser.add_argument("--quick", action="store_true", help="tiny sizes, one round (CI)")
     args = parser.parse_args()
+    extra, steps = (), 2048
+    if args.quick:
+        args.frames, args.seeds, args.repeats, steps = 1024, 2, 1, 64
+        extra = ("ppo.frames_per_batch=512",)
     try:
         import stable_baselines3  # noqa: F401
 
@@ -122,10 +132,11 @@ def main() -> None:
     times = {"solo": [], "batched": [], "sb3": []}
     with tempfile.TemporaryDirectory() as tmp:
         for r in range(args.repeats):
-            times["solo"].append(timed(train_cmd(args.algo, args.frames, 1, Path(tmp, f"s{r}"))))
+            solo_cmd = train_cmd(args.algo, args.frames, 1, Path(tmp, f"s{r}"), extra)
+            times["solo"].append(timed(solo_cmd))
             batched_dir = Path(tmp, f"b{r}")
             times["batched"].append(
-                timed(train_cmd(args.algo, args.frames, args.seeds, batched_dir))
+                timed(train_cmd(args.algo, args.frames, args.seeds, batched_dir, extra))
             )
             if sb3:
                 sb3_cmd = [sys.executable, "-c", SB3_SCRIPT, str(args.frames), "1"]
@@ -152,8 +163,8 @@ def main() -> None:
         total = sum(sp.values())
         parts = ", ".join(f"{k[:-2]} {v / total:.0%}" for k, v in sp.items())
         print(f"time in the loop, {name} (iterations 2+): {parts}")
-    fast, slow = collection_only(args.seeds, 2048)
-    print(f"collection only, {args.seeds} envs x 2048 steps, stacked actor: GymCollector "
+    fast, slow = collection_only(args.seeds, steps)
+    print(f"collection only, {args.seeds} envs x {steps} steps, stacked actor: GymCollector "
           f"{fast:.0f} frames/s, TorchRL Collector over SerialEnv {slow:.0f} frames/s "
           f"({fast / slow:.2f}x)")  # fmt: skip
 

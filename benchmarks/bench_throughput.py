@@ -12,6 +12,9 @@ Prints frames/s of each and the ratios TRGPPO/SB3 and TRGPPO/PPO. One environmen
 the paper and SB3's default. Needs ``pip install -e ".[bench]"``.
 
     python benchmarks/bench_throughput.py --frames 204800 --repeats 2
+
+``--quick`` (what ``.ci/run`` runs): one round of 2048 frames, start-up dominated; it
+checks that the script runs, its ratios mean nothing.
 """
 
 from __future__ import annotations
@@ -70,7 +73,10 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=204800)
     parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--quick", action="store_true", help="one round of 2048 frames (CI)")
     args = parser.parse_args()
+    if args.quick:
+        args.frames, args.repeats = 2048, 1
     times = {"sb3": [], "ppo": [], "trgppo": []}
     with tempfile.TemporaryDirectory() as workdir:
         for r in range(args.repeats):

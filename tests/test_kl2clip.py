@@ -178,7 +178,10 @@ def test_discrete_delta_rule_at_its_edges():
     assert d32.dtype == torch.float32 and d32.shape == (64, 1)  # dim kept, size 1
     assert torch.equal(d32, d64.float())
     whole = [discrete_delta_from_epsilon(lp[k], adv[k], eps) for k in range(64)]
-    assert torch.equal(torch.stack(whole), d32.squeeze(-1))  # the whole-tensor path too
+    # the whole-tensor path too: its logs run on one element, the batched path's on 64,
+    # which a vectorised kernel (AVX2, AVX-512) may round an ulp of float64 apart, so
+    # equal within one float32 ulp after the cast
+    torch.testing.assert_close(torch.stack(whole), d32.squeeze(-1), rtol=2.4e-7, atol=0)
     # a tensor epsilon (a schedule's float32 buffer) is taken to float64 before its logs
     e = torch.tensor(eps)
     torch.testing.assert_close(

@@ -223,15 +223,17 @@ def test_klto_clip_equals_in_loss_bounds(kind, delta):
     for key in ("loss_objective", "clip_upper_mean", "clip_lower_min", "clip_fraction"):
         torch.testing.assert_close(from_keys[key], computed[key])
     bare = td.exclude("clip_log_low", "clip_log_high")
-    from torchrl_trgppo.bounds import stored_gaussian_params
+    from torchrl_trgppo.bounds import stored_gaussian_params, trgppo_log_bounds
 
-    # both of the loss's own paths: the rebuilt distribution and the stored loc/scale
+    # both of the bounds layer's paths: the stored loc/scale (the source's, eager) and
+    # the rebuilt distribution
     params = stored_gaussian_params(trg.actor_network, bare)
     assert (params is not None) == (kind == "tanh_normal")
-    for old_dist, old_params in ((trg_old(trg, td), None), (None, params)):
-        if old_dist is None and old_params is None:
-            continue
-        log_low, log_high = trg._bounds(bare, old_dist, old_params, bare.keys(True))
+    rebuilt = trgppo_log_bounds(
+        trg_old(trg, bare), bare["action"], bare["action_log_prob"], delta, 0.2,
+        advantage=bare["advantage"],
+    )  # fmt: skip
+    for log_low, log_high in (own_bounds(trg, bare), rebuilt):
         torch.testing.assert_close(log_low, td["clip_log_low"])
         torch.testing.assert_close(log_high, td["clip_log_high"])
 
@@ -240,6 +242,14 @@ def trg_old(loss, td):
     from torchrl_trgppo.bounds import old_distribution
 
     return old_distribution(loss.actor_network, td)
+
+
+def own_bounds(loss, td):
+    """The bounds the loss computes itself for ``td`` (its bounds layer's one call)."""
+    bounds = loss.bounds_source(
+        td, loss.tensor_keys, loss.clip_epsilon, advantage=td.get("advantage", None)
+    )
+    return bounds.log_low, bounds.log_high
 
 
 def test_categorical_bounds_only_need_log_prob():
@@ -560,6 +570,7 @@ def test_in_keys_select_round_trip(kind):
     assert torch.isfinite(out["loss_objective"])
 
 
+@pytest.mark.compile
 @pytest.mark.parametrize("kind", ["mujoco", "atari"])
 def test_compiles_with_fullgraph(kind):
     actor = torchrl_script_actor(kind)
@@ -610,7 +621,12 @@ def test_statistics_read_the_old_parameters_without_rebuilding(dist_class, kwarg
     kl = policy_kl(old_distribution(actor, td), new)
     torch.testing.assert_close(out["kl_max"], kl.max())
     torch.testing.assert_close(out["kl_mean"], kl.mean())
-    assert out["clip_lower_min"] == td["clip_log_low"].exp().min()
+    # 1 / exp(max(-log_low)) against exp(min(log_low)): two roundings of one number, so
+    # equal only within float32's rounding (a relative 1.2e-7 each; one ulp apart on an
+    # AVX2 CPU, equal on an AVX-512 one)
+    torch.testing.assert_close(
+        out["clip_lower_min"], td["clip_log_low"].exp().min(), rtol=3e-7, atol=0
+    )
 
 
 def test_broken_batches_raise_by_name():
@@ -701,7 +717,7 @@ def test_bounds_of_a_batch_with_several_dimensions_are_per_sample(dist_class):
     loss = TRGClipPPOLoss(actor, critic(), delta="auto", clip_epsilon=0.2)
     assert torch.isfinite(loss(shaped.clone())["loss_objective"])  # resolves the keys too
     bare = shaped.exclude("clip_log_low", "clip_log_high")
-    own = loss._bounds(bare, None, (bare["loc"], bare["scale"]), bare.keys(True))
+    own = own_bounds(loss, bare)
     for key, from_loss in zip(("clip_log_low", "clip_log_high"), own):
         assert shaped[key].shape == shaped["action_log_prob"].shape == (4, B // 4)
         torch.testing.assert_close(shaped[key].reshape(-1), flat[key])
@@ -758,9 +774,8 @@ def test_loss_bounds_equal_klto_clip_under_every_option(kind, options):
 
     params = stored_gaussian_params(loss.actor_network, bare)
     assert (params is not None) == (kind == "fast")
-    old_dist = None if params is not None else trg_old(loss, bare)
-    own = loss._bounds(bare, old_dist, params, bare.keys(True))
-    for key, from_loss in zip(("clip_log_low", "clip_log_high"), own):
+    # one bounds layer for both: its one call gives what KLToClip writes
+    for key, from_loss in zip(("clip_log_low", "clip_log_high"), own_bounds(loss, bare)):
         torch.testing.assert_close(from_loss, expected[key])
     if options:  # the setting matters here, so a loss that dropped it would differ
         keys = ("clip_log_low", "clip_log_high")
@@ -835,7 +850,7 @@ def test_statistics_count_a_range_wider_on_either_side(as_tensor, eps, seed_dims
     the other way); the means and extremes are over the last dimension, in the bounds'
     dtype, over the whole batch or, with seed_dims=1, per run (row). clip_epsilon as a
     number (eager) and as ClipPPOLoss's float32 buffer (compiled / accelerator) agree."""
-    from torchrl_trgppo.loss import _statistics
+    from torchrl_trgppo.bounds import bound_statistics
 
     sides = torch.log1p(torch.tensor([-eps, eps], dtype=torch.float64)).tolist()
     lower, upper = sides
@@ -845,7 +860,7 @@ def test_statistics_count_a_range_wider_on_either_side(as_tensor, eps, seed_dims
     log_high[1, 0] = upper  # the second row has one wider sample fewer
     kl = torch.rand(2, 4)
     clip = torch.tensor(eps) if as_tensor else eps
-    out = _statistics(log_low, log_high, kl, clip, seed_dims)
+    out = bound_statistics(log_low, log_high, kl, clip, seed_dims)
     if seed_dims:
         wider = torch.tensor([3 / 4, 2 / 4], dtype=torch.float64)
     else:
@@ -923,16 +938,19 @@ def test_resolve_delta_gives_each_policy_its_rule():
         ({"clip_epsilon": (0.1, 0.2)},
          r"^clip_epsilon must be a single float for TRGPPO, not a tuple\.$"),
         ({"clip_epsilon": torch.tensor([0.1, 0.2])},
-         r"^clip_epsilon must be a float or a one-element tensor, got shape \(2,\)\.$"),
-        ({"clip_epsilon": 0.0}, r"^clip_epsilon must lie in \(0, 1\), got 0\.0\.$"),
-        ({"clip_epsilon": 1.0}, r"^clip_epsilon must lie in \(0, 1\), got 1\.0\.$"),
+         r"^clip_epsilon must be a number or a one-element floating-point tensor, got "
+         r"shape \(2,\) and dtype torch\.float32\.$"),
+        ({"clip_epsilon": -0.1}, r"^clip_epsilon must lie in \[0, 1\), got -0\.1\.$"),
+        ({"clip_epsilon": 1.0}, r"^clip_epsilon must lie in \[0, 1\), got 1\.0\.$"),
+        ({"clip_epsilon": torch.tensor(1.0)},
+         r"^clip_epsilon must lie in \[0, 1\), got tensor\(1\.\)\.$"),
         ({"method": "approx"}, r"^method must be one of"),
         ({"delta_side": "both"}, r"^delta_side must be one of"),
     ],
 )  # fmt: skip
 def test_trgppo_settings_are_checked_by_name(kwargs, message):
     """Each bad setting stops at construction with its own message; the good ones near
-    each limit pass (a tensor delta below 1, a clip_epsilon just inside (0, 1))."""
+    each limit pass (a tensor delta below 1, a clip_epsilon in [0, 1), 0 included)."""
     from torchrl_trgppo.bounds import check_trgppo_settings
 
     settings = {"delta": "auto", "clip_epsilon": 0.2, "method": "exact", "delta_side": "upper"}
@@ -944,6 +962,7 @@ def test_trgppo_settings_are_checked_by_name(kwargs, message):
         {"delta": 1e9},
         {"clip_epsilon": torch.tensor(0.999)},
         {"clip_epsilon": 1e-6},
+        {"clip_epsilon": 0.0},  # one rule with the math's: a schedule may reach 0
     ):
         check_trgppo_settings(**{**settings, **good})
 
@@ -1093,10 +1112,15 @@ def test_nested_keys_of_the_stored_parameters_are_read():
     assert loc is td["params", "loc"] and scale is td["params", "scale"]
     loss = TRGClipPPOLoss(actor, critic())
     assert ("params", "loc") in loss.in_keys and ("params", "scale") in loss.in_keys
-    expected = KLToClip(actor)(td.clone())
-    own = loss._bounds(td, None, (loc, scale), td.keys(True))  # the loss's fast path
-    torch.testing.assert_close(own[1], expected["clip_log_high"])
-    torch.testing.assert_close(own[0], expected["clip_log_low"])
+    from torchrl_trgppo.bounds import trgppo_log_bounds
+
+    # the stored loc/scale read at their nested keys give the rebuilt policy's bounds
+    expected = trgppo_log_bounds(
+        trg_old(loss, td), td["action"], td["action_log_prob"], "auto", 0.2
+    )
+    own = own_bounds(loss, td)
+    torch.testing.assert_close(own[1], expected[1])
+    torch.testing.assert_close(own[0], expected[0])
 
 
 def test_a_module_that_is_no_actor_is_named():

@@ -2,15 +2,27 @@
 
 Between the math (:mod:`torchrl_trgppo.kl2clip`, plain tensors) and the TorchRL modules
 (:class:`~torchrl_trgppo.KLToClip`, :class:`~torchrl_trgppo.TRGClipPPOLoss`), which both
-import from here and not from each other: reading a policy's distribution (its Gaussian
-parts, the whitened action), rebuilding the old distribution from stored parameters,
-resolving ``delta="auto"``, and the bounds of a batch of stored samples.
+call it through one entry point and import nothing from each other:
+
+* :class:`BoundsSettings` -- the TRGPPO settings, checked once;
+* :class:`BoundsSource` -- built once per actor; ``source(tensordict, keys, clip_epsilon)``
+  returns the :class:`Bounds` of a batch: read from the data and checked, or computed from
+  the stored old policy (``delta="auto"`` resolved, truncated and annealed as the settings
+  say);
+* :meth:`Bounds.statistics` and :func:`bound_statistics` -- the clipping-range and KL
+  statistics, for the loss and for a trainer alike.
+
+The rest are the parts it is built from, public for users who compose their own:
+reading a policy's distribution (its Gaussian parts, the whitened action), rebuilding the
+old distribution from stored parameters, resolving ``delta="auto"``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import InitVar, dataclass, field
 
 import torch
 from tensordict import TensorDictBase
@@ -26,18 +38,25 @@ from torchrl.modules.distributions import IndependentNormal, TanhNormal
 from torchrl_trgppo.kl2clip import (
     DELTA_SIDES,
     GAUSSIAN_METHODS,
-    _gaussian_log_ratio,
-    _truncation_limits,
+    check_clip_epsilon,
     discrete_delta_from_epsilon,
     discrete_log_bounds,
     gaussian_delta_from_epsilon,
     gaussian_log_bounds,
+    gaussian_log_ratios,
+    log_epsilon_sides,
     truncate_log_bounds,
+    truncation_limits,
 )
 
 __all__ = [
+    "STATISTICS",
+    "Bounds",
+    "BoundsSettings",
+    "BoundsSource",
     "StoredGaussian",
     "anneal_log_bounds",
+    "bound_statistics",
     "check_seed_dims",
     "check_trgppo_settings",
     "default_truncate",
@@ -52,6 +71,7 @@ __all__ = [
     "prob_module",
     "reject_composite",
     "resolve_delta",
+    "setting_property",
     "squash_limits",
     "stored_gaussian",
     "stored_gaussian_params",
@@ -333,6 +353,139 @@ def anneal_log_bounds(
     return torch.log1p(torch.expm1(log_low) * factor), torch.log1p(torch.expm1(log_high) * factor)
 
 
+# --------------------------------------------------------------------------------------
+# The settings, checked once
+# --------------------------------------------------------------------------------------
+
+
+def host_epsilon(clip_epsilon):
+    """``clip_epsilon`` as a number where reading it costs no synchronisation (a CPU
+    tensor, eager), else as given."""
+    if (
+        isinstance(clip_epsilon, torch.Tensor)
+        and clip_epsilon.device.type == "cpu"
+        and not torch.compiler.is_compiling()
+    ):
+        # reading a CPU tensor synchronises nothing and saves a dozen tensor ops; on an
+        # accelerator, or compiled, ClipPPOLoss's scheduled buffer stays a tensor
+        return float(clip_epsilon)
+    return clip_epsilon
+
+
+def default_truncate(method: str, truncate: bool | None) -> bool:
+    """``truncate=None`` means the paper's truncation, except for the released code's bounds."""
+    if truncate is None:
+        return method != "reference"
+    if not isinstance(truncate, bool):
+        raise ValueError(f"truncate must be True, False or None, got {truncate!r}.")
+    return truncate
+
+
+def check_seed_dims(seed_dims) -> int:
+    """``seed_dims`` must be a non-negative integer."""
+    if isinstance(seed_dims, bool) or not isinstance(seed_dims, int) or seed_dims < 0:
+        raise ValueError(f"seed_dims must be a non-negative integer, got {seed_dims!r}.")
+    return seed_dims
+
+
+def check_trgppo_settings(delta, clip_epsilon, method, delta_side: str = "upper") -> None:
+    """Fail early, naming the setting, on a bad delta, clip_epsilon, method or delta_side.
+
+    ``clip_epsilon`` goes through :func:`~torchrl_trgppo.kl2clip.check_clip_epsilon`, the
+    package's one check of it, with its value read here, at construction (a schedule may
+    anneal it to 0 later); ``None`` skips it.
+    """
+    if isinstance(delta, str):
+        if delta != "auto":
+            raise ValueError(f"delta must be a positive number or 'auto', got {delta!r}.")
+    elif isinstance(delta, torch.Tensor):
+        # checked once here, at construction, so the forward needs no host read for it
+        if not delta.is_floating_point() or not bool((torch.isfinite(delta) & (delta > 0)).all()):
+            raise ValueError(f"delta must be positive and finite everywhere, got {delta!r}.")
+    else:
+        try:
+            ok = not isinstance(delta, bool) and 0 < float(delta) < float("inf")
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise ValueError(f"delta must be a positive number or 'auto', got {delta!r}.")
+    if clip_epsilon is not None:
+        check_clip_epsilon(clip_epsilon, read=True)
+    if method not in GAUSSIAN_METHODS:
+        raise ValueError(f"method must be one of {GAUSSIAN_METHODS}, got {method!r}.")
+    if delta_side not in DELTA_SIDES:
+        raise ValueError(f"delta_side must be one of {DELTA_SIDES}, got {delta_side!r}.")
+
+
+@dataclass(frozen=True, eq=False)
+class BoundsSettings:
+    """TRGPPO's settings of the bounds, checked once, at construction, by name.
+
+    Args:
+        delta: the trust-region radius :math:`\\delta` (a positive number or tensor), or
+            ``"auto"``: the paper's epsilon-matched rules (:func:`resolve_delta`).
+        method: Gaussian bounds, ``"exact"``, ``"isotropic"`` or ``"reference"``
+            (:func:`~torchrl_trgppo.gaussian_log_bounds`).
+        delta_side: the side ``delta="auto"`` matches to PPO's at the mode (Gaussian).
+        truncate: PPO's truncation of the range; ``None`` (resolved here): on, except
+            for ``method="reference"``.
+        anneal_factor: shrink the range towards 1 by this factor in ratio space, in
+            (0, 1] (:func:`anneal_log_bounds`).
+        validate: check the inputs for NaN/infinite values (one host read per batch).
+        seed_dims: leading batch dimensions that index independent runs.
+        clip_epsilon: PPO's :math:`\\epsilon` as the caller holds it, checked here (its
+            value read once, at construction) and not kept: the caller passes its own,
+            possibly scheduled, epsilon to every :class:`BoundsSource` call.
+
+    ``dataclasses.replace(settings, anneal_factor=f)`` gives the same settings with
+    another factor, checked again.
+    """
+
+    delta: float | torch.Tensor | str = "auto"
+    method: str = "exact"
+    delta_side: str = "upper"
+    truncate: bool | None = None
+    anneal_factor: float = 1.0
+    validate: bool = True
+    seed_dims: int = 0
+    clip_epsilon: InitVar[float | torch.Tensor | None] = None
+
+    def __post_init__(self, clip_epsilon):
+        check_trgppo_settings(self.delta, clip_epsilon, self.method, self.delta_side)
+        object.__setattr__(self, "truncate", default_truncate(self.method, self.truncate))
+        factor = self.anneal_factor
+        ok = isinstance(factor, (int, float)) and not isinstance(factor, bool)
+        if not (ok and 0 < factor <= 1):
+            raise ValueError(f"anneal_factor must lie in (0, 1], got {factor!r}.")
+        object.__setattr__(self, "anneal_factor", float(factor))
+        if not isinstance(self.validate, bool):
+            raise ValueError(f"validate must be True or False, got {self.validate!r}.")
+        object.__setattr__(self, "seed_dims", check_seed_dims(self.seed_dims))
+
+    @property
+    def auto(self) -> bool:
+        return isinstance(self.delta, str)
+
+
+def setting_property(name: str) -> property:
+    """A module attribute that reads and sets one of its ``bounds_source``'s
+    :class:`BoundsSettings` (set: the settings replaced, and checked again)."""
+
+    def get(self):
+        return getattr(self.bounds_source.settings, name)
+
+    def set_(self, value):
+        source = self.bounds_source
+        source.settings = dataclasses.replace(source.settings, **{name: value})
+
+    return property(get, set_, doc=f"The bounds' ``{name}`` (:class:`BoundsSettings`).")
+
+
+# --------------------------------------------------------------------------------------
+# The bounds of a batch of stored samples
+# --------------------------------------------------------------------------------------
+
+
 def trgppo_log_bounds(
     dist: D.Distribution,
     action: torch.Tensor,
@@ -375,14 +528,9 @@ def trgppo_log_bounds(
         loc, scale, squash = gaussian_parts(dist)
         limits = None if squash is None else squash_limits(squash.low, squash.high, loc.device)
         z = whiten(action, loc, scale, squash is not None, limits)
-        delta_max = None
-        if isinstance(delta, str):  # "auto"
-            delta = gaussian_auto_delta(clip_epsilon, z.shape[-1], method, delta_side)
-            delta_max = gaussian_auto_delta_max(z.shape[-1], method, delta_side)
-        return gaussian_sample_log_bounds(
-            z, log_prob, delta, clip_epsilon, method, validate,
-            truncate=truncate, anneal_factor=anneal_factor, delta_max=delta_max,
-        )  # fmt: skip
+        return _gaussian_bounds(
+            z, log_prob, delta, clip_epsilon, method, delta_side, validate, truncate, anneal_factor
+        )
     delta = resolve_delta(
         delta, dist, clip_epsilon, method, log_prob, advantage, delta_side, seed_dims
     )
@@ -390,18 +538,20 @@ def trgppo_log_bounds(
     return _finish(log_low, log_high, clip_epsilon, truncate, anneal_factor)
 
 
-def host_epsilon(clip_epsilon):
-    """``clip_epsilon`` as a number where reading it costs no synchronisation (a CPU
-    tensor, eager), else as given."""
-    if (
-        isinstance(clip_epsilon, torch.Tensor)
-        and clip_epsilon.device.type == "cpu"
-        and not torch.compiler.is_compiling()
-    ):
-        # reading a CPU tensor synchronises nothing and saves a dozen tensor ops; on an
-        # accelerator, or compiled, ClipPPOLoss's scheduled buffer stays a tensor
-        return float(clip_epsilon)
-    return clip_epsilon
+def _gaussian_bounds(
+    z, log_prob, delta, clip_epsilon, method, delta_side, validate, truncate, anneal_factor
+):
+    # delta="auto" resolved for the action dimension; the rule's bound at eps -> 1 picks
+    # the Newton steps of a tensor eps without reading it
+    delta_max = None
+    if isinstance(delta, str):
+        d = z.shape[-1]
+        delta = gaussian_auto_delta(clip_epsilon, d, method, delta_side)
+        delta_max = gaussian_auto_delta_max(d, method, delta_side)
+    return gaussian_sample_log_bounds(
+        z, log_prob, delta, clip_epsilon, method, validate,
+        truncate=truncate, anneal_factor=anneal_factor, delta_max=delta_max,
+    )  # fmt: skip
 
 
 def _finish(log_low, log_high, clip_epsilon, truncate: bool, anneal_factor: float):
@@ -441,9 +591,9 @@ def gaussian_sample_log_bounds(
     ):
         # the common case in three ops: cast, one clamp to PPO's sides (which also
         # keeps each side on its side of 0), split
-        log_ratio = _gaussian_log_ratio(z, delta, method, validate and tensor_delta, delta_max)
+        log_ratio = gaussian_log_ratios(z, delta, method, validate and tensor_delta, delta_max)
         _check_bounds_shape(log_ratio.shape[1:], log_prob.shape)
-        lo, hi = _truncation_limits(float(clip_epsilon), log_prob.dtype, str(log_prob.device))
+        lo, hi = truncation_limits(float(clip_epsilon), log_prob.dtype, str(log_prob.device))
         sides = (2, *([1] * log_prob.ndim))  # the stacked side dimension first
         log_ratio = log_ratio.to(log_prob.dtype).clamp(lo.view(sides), hi.view(sides))
         log_low, log_high = log_ratio.unbind(0)
@@ -481,6 +631,199 @@ def _check_finite_batch(z: torch.Tensor, log_prob: torch.Tensor) -> None:
         )
 
 
+# --------------------------------------------------------------------------------------
+# The entry point: one call per batch
+# --------------------------------------------------------------------------------------
+
+#: the names of :func:`bound_statistics`' outputs, in the order it gives them
+STATISTICS = (
+    "clip_upper_mean",
+    "clip_upper_max",
+    "clip_lower_mean",
+    "clip_lower_min",
+    "clip_wider_fraction",
+    "kl_mean",
+    "kl_max",
+)
+
+
+class BoundsSource:
+    """The TRGPPO bounds of an actor's stored samples: the one entry point of this layer.
+
+    Built once (per loss or ``KLToClip``); called once per batch. It owns every decision
+    between the data and the math: read the bounds already in the data (checked, and
+    truncated again) or compute them; read a Gaussian's stored ``loc``/``scale``
+    directly (eager) or rebuild the old distribution (compiled, or any other class);
+    resolve ``delta="auto"``; whiten; truncate and anneal per the settings.
+
+    Args:
+        actor: the policy (a tensordict.nn probabilistic module or sequence); only its
+            distribution class and keys are read.
+        settings: the :class:`BoundsSettings`.
+    """
+
+    statistic_names = STATISTICS  # what Bounds.statistics gives
+
+    def __init__(self, actor, settings: BoundsSettings):
+        self.prob_module = prob_module(actor)
+        reject_composite(self.prob_module)
+        self.settings = settings
+        # where the old Gaussian's loc/scale sit in the data (None: rebuild the
+        # distribution), read once: per minibatch it is Python cost
+        self.gaussian = stored_gaussian(self.prob_module)
+
+    def __call__(
+        self,
+        tensordict: TensorDictBase,
+        keys,
+        clip_epsilon,
+        *,
+        advantage: torch.Tensor | Callable[[], torch.Tensor] | None = None,
+        stored: bool = True,
+        caller: str = "TRGClipPPOLoss",
+    ) -> Bounds:
+        """The :class:`Bounds` of ``tensordict``'s samples.
+
+        Args:
+            tensordict: the batch: the old policy's distribution parameters, the action
+                and its log-probability (or the bounds themselves).
+            keys: where they are: an object with the attributes ``action``,
+                ``sample_log_prob``, ``log_low`` and ``log_high`` (a loss's or
+                ``KLToClip``'s ``tensor_keys``).
+            clip_epsilon: PPO's :math:`\\epsilon` (a number or a one-element tensor).
+            advantage: the advantage, or a function that computes it, called only
+                where the bounds need it (``delta="auto"`` on a categorical policy).
+            stored: read the bounds at ``keys.log_low``/``log_high`` when the data holds
+                them (``False``: always compute them, as ``KLToClip`` does).
+            caller: the name the error messages give.
+        """
+        s = self.settings
+        eps = host_epsilon(clip_epsilon)
+        present = tensordict.keys(True)
+        if stored and (keys.log_low in present or keys.log_high in present):
+            log_low, log_high = self._read(tensordict, keys, eps)
+            return Bounds(log_low, log_high, eps, s.seed_dims, self, tensordict)
+        for name in ("action", "sample_log_prob"):
+            key = getattr(keys, name)
+            if key not in present:
+                raise KeyError(
+                    f"{caller} needs {name} at {key!r} to compute the clipping "
+                    f"bounds; set it with {caller.split('(')[0]}.set_keys({name}=...)."
+                )
+        action, log_prob = tensordict.get(keys.action), tensordict.get(keys.sample_log_prob)
+        # eager only: compiled, reading the distribution's parameters traces to a faster
+        # graph (measured, benchmarks/bench_loss_overhead.py)
+        params = None
+        if self.gaussian is not None and not torch.compiler.is_compiling():
+            params = stored_gaussian_params(self.prob_module, tensordict, self.gaussian)
+        if params is not None:
+            limits = self.gaussian.limits
+            if limits is not None and isinstance(limits[0], torch.Tensor):
+                limits = tuple(t.to(action.device) for t in limits)
+            z = whiten(action, *params, self.gaussian.squash, limits)
+            log_low, log_high = _gaussian_bounds(
+                z, log_prob, s.delta, eps, s.method, s.delta_side, s.validate,
+                s.truncate, s.anneal_factor,
+            )  # fmt: skip
+            return Bounds(log_low, log_high, eps, s.seed_dims, self, tensordict, old_params=params)
+        dist = old_distribution(self.prob_module, tensordict)
+        if s.auto and is_discrete(dist) and callable(advantage):
+            advantage = advantage()
+        log_low, log_high = trgppo_log_bounds(
+            dist, action, log_prob, s.delta, eps, s.method, advantage, s.validate,
+            delta_side=s.delta_side, truncate=s.truncate, anneal_factor=s.anneal_factor,
+            seed_dims=s.seed_dims,
+        )  # fmt: skip
+        return Bounds(log_low, log_high, eps, s.seed_dims, self, tensordict, old_dist=dist)
+
+    def _read(self, tensordict, keys, eps):
+        low_key, high_key = keys.log_low, keys.log_high
+        present = tensordict.keys(True)
+        if low_key not in present or high_key not in present:
+            raise KeyError(
+                f"the tensordict holds only one of the TRGPPO bounds {low_key!r} and "
+                f"{high_key!r}; KLToClip writes both (or remove both to have the loss "
+                f"compute them)."
+            )
+        log_low, log_high = tensordict.get(low_key), tensordict.get(high_key)
+        batch_shape = tensordict.get(keys.sample_log_prob).shape
+        if log_low.shape != batch_shape or log_high.shape != batch_shape:
+            raise ValueError(
+                f"the TRGPPO bounds at {low_key!r}/{high_key!r} have shapes "
+                f"{tuple(log_low.shape)}/{tuple(log_high.shape)}, but the log-prob has shape "
+                f"{tuple(batch_shape)}; they must match (one bound per sample)."
+            )
+        if self.settings.validate and not bool(torch.isfinite(log_low + log_high).all()):
+            raise ValueError(
+                f"the TRGPPO bounds at {low_key!r}/{high_key!r} hold NaN: whatever wrote "
+                f"them (KLToClip with validate=False?) was given a broken batch."
+            )
+        log_low, log_high = log_low.detach(), log_high.detach()
+        if not self.settings.truncate:
+            return log_low, log_high
+        # idempotent for bounds KLToClip truncated with the same epsilon
+        return truncate_log_bounds(log_low, log_high, eps)
+
+
+@dataclass
+class Bounds:
+    """The per-sample log clipping range of a batch, as :class:`BoundsSource` gives it.
+
+    ``log_low``/``log_high`` have the log-prob's batch shape. :meth:`statistics` reads
+    the old policy the bounds were computed from, or, for bounds read from the data,
+    looks it up there (only when asked).
+    """
+
+    log_low: torch.Tensor
+    log_high: torch.Tensor
+    clip_epsilon: float | torch.Tensor
+    seed_dims: int
+    source: BoundsSource = field(repr=False)
+    tensordict: TensorDictBase = field(repr=False)
+    old_params: tuple | None = field(default=None, repr=False)
+    old_dist: D.Distribution | None = field(default=None, repr=False)
+
+    def kl(self, new_dist: D.Distribution, log_weight: torch.Tensor | None = None):
+        """Per state :math:`D_{KL}(\\pi_{old} \\| \\pi)`: exact where the old policy's
+        parameters are in the data, else the per-sample estimate ``r - 1 - log r`` from
+        ``log_weight`` (unbiased from samples of the old policy)."""
+        params, dist = self.old_params, self.old_dist
+        if params is None and dist is None:
+            source = self.source
+            if source.gaussian is not None and not torch.compiler.is_compiling():
+                params = stored_gaussian_params(
+                    source.prob_module, self.tensordict, source.gaussian
+                )
+            if params is None:
+                try:
+                    dist = old_distribution(source.prob_module, self.tensordict)
+                except KeyError:
+                    dist = None
+        if params is not None:
+            return diag_gaussian_kl(*params, new_dist)
+        if dist is not None:
+            return policy_kl(dist, new_dist)
+        if log_weight is None:
+            raise KeyError(
+                "the KL statistics need the old policy's distribution parameters in the "
+                "data, or the log-ratio for the per-sample estimate."
+            )
+        return torch.expm1(log_weight) - log_weight
+
+    def statistics(self, new_dist: D.Distribution, log_weight: torch.Tensor | None = None) -> dict:
+        """:func:`bound_statistics` of these bounds against the updated policy ``new_dist``."""
+        with torch.no_grad():
+            kl = self.kl(new_dist, log_weight)
+            return bound_statistics(
+                self.log_low, self.log_high, kl, self.clip_epsilon, self.seed_dims
+            )
+
+
+# --------------------------------------------------------------------------------------
+# The policy change and the statistics
+# --------------------------------------------------------------------------------------
+
+
 def policy_kl(old: D.Distribution, new: D.Distribution) -> torch.Tensor:
     """Per-state KL, the paper's :math:`D^s_{KL}(\\pi_{old}, \\pi)` (Section 4.1).
 
@@ -505,48 +848,31 @@ def diag_gaussian_kl(loc0, scale0, new: D.Distribution) -> torch.Tensor:
     return (per_dim.sum(-1) - loc0.shape[-1]) * 0.5
 
 
-def default_truncate(method: str, truncate: bool | None) -> bool:
-    """``truncate=None`` means the paper's truncation, except for the released code's bounds."""
-    if truncate is None:
-        return method != "reference"
-    if not isinstance(truncate, bool):
-        raise ValueError(f"truncate must be True, False or None, got {truncate!r}.")
-    return truncate
+def bound_statistics(log_low, log_high, kl, clip_epsilon, seed_dims: int = 0) -> dict:
+    """The clipping-range and KL statistics of a batch, one number each (per run).
 
-
-def check_seed_dims(seed_dims) -> int:
-    """``seed_dims`` must be a non-negative integer."""
-    if isinstance(seed_dims, bool) or not isinstance(seed_dims, int) or seed_dims < 0:
-        raise ValueError(f"seed_dims must be a non-negative integer, got {seed_dims!r}.")
-    return seed_dims
-
-
-def check_trgppo_settings(delta, clip_epsilon, method, delta_side: str = "upper") -> None:
-    """Fail early, naming the setting, on a bad delta, clip_epsilon, method or delta_side."""
-    if isinstance(delta, str):
-        if delta != "auto":
-            raise ValueError(f"delta must be a positive number or 'auto', got {delta!r}.")
-    elif isinstance(delta, torch.Tensor):
-        # checked once here, at construction, so the forward needs no host read for it
-        if not delta.is_floating_point() or not bool((torch.isfinite(delta) & (delta > 0)).all()):
-            raise ValueError(f"delta must be positive and finite everywhere, got {delta!r}.")
-    else:
-        try:
-            ok = not isinstance(delta, bool) and 0 < float(delta) < float("inf")
-        except (TypeError, ValueError):
-            ok = False
-        if not ok:
-            raise ValueError(f"delta must be a positive number or 'auto', got {delta!r}.")
-    if isinstance(clip_epsilon, (tuple, list)):
-        raise ValueError("clip_epsilon must be a single float for TRGPPO, not a tuple.")
-    if isinstance(clip_epsilon, torch.Tensor) and clip_epsilon.numel() != 1:
-        raise ValueError(
-            f"clip_epsilon must be a float or a one-element tensor, got shape "
-            f"{tuple(clip_epsilon.shape)}."
-        )
-    if not 0 < float(clip_epsilon) < 1:  # at construction: its schedule may reach 0 later
-        raise ValueError(f"clip_epsilon must lie in (0, 1), got {clip_epsilon!r}.")
-    if method not in GAUSSIAN_METHODS:
-        raise ValueError(f"method must be one of {GAUSSIAN_METHODS}, got {method!r}.")
-    if delta_side not in DELTA_SIDES:
-        raise ValueError(f"delta_side must be one of {DELTA_SIDES}, got {delta_side!r}.")
+    ``clip_upper_mean``/``clip_upper_max`` of :math:`u^{\\delta,\\epsilon}`,
+    ``clip_lower_mean``/``clip_lower_min`` of :math:`l^{\\delta,\\epsilon}`,
+    ``clip_wider_fraction`` (the share of samples whose range is wider than PPO's on
+    either side, PPO's range rounded as the truncation rounds it in the bounds' dtype, so a
+    truncated sample never counts), and ``kl_mean``/``kl_max`` over states. Over the whole
+    batch whatever its dimensions; with ``seed_dims`` per run (the leading dimensions).
+    """
+    lead = log_low.shape[:seed_dims]
+    log_low, log_high, kl = (t.reshape(*lead, -1) for t in (log_low, log_high, kl))
+    # stacked: at 64 samples each reduction is dispatch cost, not arithmetic
+    dtype = log_high.dtype
+    ratio_means = torch.stack([log_high, log_low]).exp().mean(-1)
+    maxes = torch.stack([log_high, log_low.neg(), kl.to(dtype)]).amax(-1)
+    extremes = maxes[:2].exp()
+    lower, upper = log_epsilon_sides(clip_epsilon, dtype)
+    wider = (log_high > upper) | (log_low < lower)
+    return {
+        "clip_upper_mean": ratio_means[0],
+        "clip_upper_max": extremes[0],
+        "clip_lower_mean": ratio_means[1],
+        "clip_lower_min": extremes[1].reciprocal(),
+        "clip_wider_fraction": wider.to(dtype).mean(-1),
+        "kl_mean": kl.mean(-1).to(dtype),
+        "kl_max": maxes[2],
+    }

@@ -330,7 +330,7 @@ def discrete_delta_from_epsilon(
         >>> round(discrete_delta_from_epsilon(lp, adv, 0.2).item(), 4)
         0.0413
     """
-    _check_epsilon(clip_epsilon)
+    check_clip_epsilon(clip_epsilon)
     if log_prob.numel() != advantage.numel():
         raise ValueError(
             f"advantage must have one entry per log_prob; got {advantage.numel()} and "
@@ -345,7 +345,9 @@ def discrete_delta_from_epsilon(
         lp = log_prob.to(dtype).clamp(max=0.0)
         adv = advantage.reshape(log_prob.shape).to(device=lp.device)
         reduce = {"dim": dim, "keepdim": True}
-    log_up, log_down = _log_epsilon_sides(clip_epsilon, dtype)
+    # a number's sides exact, a tensor's in the computation's dtype
+    sides_dtype = dtype if isinstance(clip_epsilon, torch.Tensor) else None
+    log_down, log_up = log_epsilon_sides(clip_epsilon, sides_dtype)
     ninf = torch.full_like(lp, -math.inf)
     usable_up = (adv > 0) & (lp + log_up < 0)
     lp_plus = torch.where(usable_up, lp, ninf).amax(**reduce)
@@ -704,15 +706,15 @@ def gaussian_log_bounds(
         >>> log_high.exp()  # two standard deviations out, the range is wider
         tensor([1.4497, 2.2945])
     """
-    log_ratio = _gaussian_log_ratio(z, delta, method, validate, delta_max).to(z.dtype)
+    log_ratio = gaussian_log_ratios(z, delta, method, validate, delta_max).to(z.dtype)
     log_low, log_high = log_ratio.unbind(0)
     return log_low.clamp(max=0.0), log_high.clamp(min=0.0)
 
 
-def _gaussian_log_ratio(
+def gaussian_log_ratios(
     z, delta, method: str, validate: bool, delta_max: float | None = None
 ) -> torch.Tensor:
-    """:func:`gaussian_log_bounds` before the clamp to the right side of 0 (rounding) and
+    """:func:`gaussian_log_bounds` (Eq. 3) before the clamp to the right side of 0 (rounding) and
     the cast back: the log ratios at both roots stacked, ``[2, *batch]``, in the
     computation's dtype. Callers that truncate clamp once, to PPO's sides."""
     _check_finite("z", z, validate)
@@ -823,7 +825,7 @@ def gaussian_delta_from_epsilon(
         ...     gaussian_delta_from_epsilon(0.2, 3, rule="reference"), 6)
         (0.0377, 0.010645)
     """
-    _check_epsilon(clip_epsilon)
+    check_clip_epsilon(clip_epsilon)
     if isinstance(action_dim, bool) or not isinstance(action_dim, int) or action_dim < 1:
         raise ValueError(f"action_dim must be a positive integer, got {action_dim!r}.")
     if side not in DELTA_SIDES:
@@ -833,7 +835,7 @@ def gaussian_delta_from_epsilon(
     d = action_dim
     if isinstance(clip_epsilon, torch.Tensor):
         dtype = _compute_dtype(clip_epsilon.device)
-        log_up, log_down = _log_epsilon_sides(clip_epsilon, dtype)
+        log_down, log_up = log_epsilon_sides(clip_epsilon, dtype)
         log_r, expm1 = (log_up if side == "upper" else log_down), torch.expm1
     else:
         log_r = math.log1p(clip_epsilon) if side == "upper" else math.log1p(-clip_epsilon)
@@ -849,28 +851,45 @@ def gaussian_delta_from_epsilon(
 # --------------------------------------------------------------------------------------
 
 
-def _check_epsilon(clip_epsilon) -> None:
+def check_clip_epsilon(clip_epsilon, read: bool = False) -> None:
+    """PPO's epsilon: a number in [0, 1) (a schedule may anneal it to 0), or a one-element
+    floating-point tensor, whose value is checked only with ``read=True`` (at a module's
+    construction: reading an accelerator's tensor per batch would synchronise).
+
+    The one check of ``clip_epsilon`` in the package: the math, ``KLToClip`` and the
+    loss all call it.
+    """
+    if isinstance(clip_epsilon, (tuple, list)):
+        raise ValueError("clip_epsilon must be a single float for TRGPPO, not a tuple.")
     if isinstance(clip_epsilon, torch.Tensor):
-        # a schedule's buffer: its value would cost a host synchronisation, its kind not
         if clip_epsilon.numel() != 1 or not clip_epsilon.is_floating_point():
             raise ValueError(
                 f"clip_epsilon must be a number or a one-element floating-point tensor, got "
                 f"shape {tuple(clip_epsilon.shape)} and dtype {clip_epsilon.dtype}."
             )
-        return
-    if isinstance(clip_epsilon, bool) or not (
-        isinstance(clip_epsilon, (int, float)) and 0 <= clip_epsilon < 1
-    ):
+        if not read or clip_epsilon.device.type == "meta":
+            return
+        value = float(clip_epsilon)
+    else:
+        value = clip_epsilon
+    if isinstance(value, bool) or not (isinstance(value, (int, float)) and 0 <= value < 1):
         raise ValueError(f"clip_epsilon must lie in [0, 1), got {clip_epsilon!r}.")
 
 
-def _log_epsilon_sides(clip_epsilon, dtype: torch.dtype) -> tuple:
-    """``(log(1+eps), log(1-eps))``, as 0-d tensors of ``dtype`` for a tensor epsilon (on
-    its own device: a 0-d tensor mixes with tensors on any device)."""
+def log_epsilon_sides(clip_epsilon, dtype: torch.dtype | None = None) -> tuple:
+    """PPO's log range ``(log(1-eps), log(1+eps))``, low side first as everywhere here.
+
+    A tensor epsilon gives 0-d tensors of ``dtype`` on its own device (a 0-d tensor mixes
+    with tensors on any device); a number gives numbers: exact (float64) for
+    ``dtype=None``, else rounded as ``dtype`` rounds them, so that a clamp to them and a
+    comparison with them agree bit for bit.
+    """
     if isinstance(clip_epsilon, torch.Tensor):
         eps = clip_epsilon.to(dtype=dtype).reshape(())
-        return torch.log1p(eps), torch.log1p(-eps)
-    return math.log1p(clip_epsilon), math.log1p(-clip_epsilon)
+        return torch.log1p(-eps), torch.log1p(eps)
+    if dtype is None:
+        return math.log1p(-clip_epsilon), math.log1p(clip_epsilon)
+    return _rounded_log_sides(float(clip_epsilon), dtype)
 
 
 def truncate_log_bounds(
@@ -901,7 +920,7 @@ def truncate_log_bounds(
         >>> high.exp()
         tensor([1.2000, 1.6487])
     """
-    _check_epsilon(clip_epsilon)
+    check_clip_epsilon(clip_epsilon)
     if log_low.shape != log_high.shape:
         raise ValueError(
             f"log_low and log_high must have one shape, got {tuple(log_low.shape)} and "
@@ -909,7 +928,7 @@ def truncate_log_bounds(
         )
     if not isinstance(clip_epsilon, torch.Tensor) and not torch.compiler.is_compiling():
         # a number: clamp to the sides as the tensor path computes them, two ops
-        lower, upper = _log_sides(float(clip_epsilon), log_low.dtype)
+        lower, upper = log_epsilon_sides(float(clip_epsilon), log_low.dtype)
         return log_low.clamp(max=lower), log_high.clamp(min=upper)
     eps = torch.as_tensor(clip_epsilon, dtype=log_low.dtype, device=log_low.device)
     return (
@@ -919,18 +938,18 @@ def truncate_log_bounds(
 
 
 @functools.lru_cache(maxsize=64)
-def _truncation_limits(clip_epsilon: float, dtype: torch.dtype, device: str):
+def truncation_limits(clip_epsilon: float, dtype: torch.dtype, device: str):
     """``(min, max)`` of shape ``[2]`` that truncate stacked ``[log_low, log_high]`` (viewed
     as ``[2, 1, ...]``) in one clamp: the low side to at most ``log(1-eps)``, the high one
     to at least ``log(1+eps)``, as :func:`truncate_log_bounds` rounds them."""
-    lower, upper = _log_sides(clip_epsilon, dtype)
+    lower, upper = _rounded_log_sides(clip_epsilon, dtype)
     lo = torch.tensor([-math.inf, upper], dtype=dtype, device=device)
     hi = torch.tensor([lower, math.inf], dtype=dtype, device=device)
     return lo, hi
 
 
 @functools.lru_cache(maxsize=64)
-def _log_sides(clip_epsilon: float, dtype: torch.dtype) -> tuple[float, float]:
+def _rounded_log_sides(clip_epsilon: float, dtype: torch.dtype) -> tuple[float, float]:
     """``(log(1-eps), log(1+eps))`` rounded as ``dtype`` rounds them: exact as numbers."""
     eps = torch.tensor(clip_epsilon, dtype=dtype)
     return float(torch.log1p(-eps)), float(torch.log1p(eps))

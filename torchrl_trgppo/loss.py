@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -10,38 +11,9 @@ from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives import ClipPPOLoss
 
-from torchrl_trgppo.bounds import (
-    check_seed_dims,
-    check_trgppo_settings,
-    default_truncate,
-    diag_gaussian_kl,
-    gaussian_auto_delta,
-    gaussian_auto_delta_max,
-    gaussian_sample_log_bounds,
-    host_epsilon,
-    is_discrete,
-    old_distribution,
-    policy_kl,
-    prob_module,
-    reject_composite,
-    stored_gaussian,
-    stored_gaussian_params,
-    trgppo_log_bounds,
-    whiten,
-)
-from torchrl_trgppo.kl2clip import _log_sides, truncate_log_bounds
+from torchrl_trgppo.bounds import BoundsSettings, BoundsSource, setting_property
 
 __all__ = ["TRGClipPPOLoss"]
-
-_STAT_KEYS = (
-    "clip_upper_mean",
-    "clip_upper_max",
-    "clip_lower_mean",
-    "clip_lower_min",
-    "clip_wider_fraction",
-    "kl_mean",
-    "kl_max",
-)
 
 
 class TRGClipPPOLoss(ClipPPOLoss):
@@ -166,29 +138,31 @@ class TRGClipPPOLoss(ClipPPOLoss):
         seed_dims: int = 0,
         **kwargs,
     ):
-        check_trgppo_settings(delta, clip_epsilon, method, delta_side)
+        settings = BoundsSettings(
+            delta, method, delta_side, truncate, anneal_factor, validate, seed_dims,
+            clip_epsilon=clip_epsilon,
+        )  # fmt: skip
         # TorchRL's legacy alias, mapped before we look at the actor (ClipPPOLoss maps
         # critic= itself)
         if actor_network is None:
             actor_network = kwargs.pop("actor", None)
         if actor_network is None:
             raise TypeError("TRGClipPPOLoss needs actor_network (or its alias actor).")
-        reject_composite(actor_network)
+        self.bounds_source = BoundsSource(actor_network, settings)
         # per-forward scratch space, mutated in place: attribute assignment on a
         # LossModule goes through nn.Module.__setattr__, which costs on every minibatch
         self._trg = {"bounds": None, "dist": None}
         self.log_statistics = log_statistics
         super().__init__(actor_network, critic_network, clip_epsilon=clip_epsilon, **kwargs)
-        self.delta = delta
-        self.method = method
-        self.delta_side = delta_side
-        self.truncate = default_truncate(method, truncate)
-        self.anneal_factor = float(anneal_factor)
-        self.validate = validate
-        self.seed_dims = check_seed_dims(seed_dims)
-        # where the old Gaussian's loc/scale sit in the data (None: rebuild the
-        # distribution), read once: per minibatch it is Python cost
-        self._gaussian = stored_gaussian(actor_network)
+
+    # the settings live in the bounds layer; these read and set them there (checked)
+    delta = setting_property("delta")
+    method = setting_property("method")
+    delta_side = setting_property("delta_side")
+    truncate = setting_property("truncate")
+    anneal_factor = setting_property("anneal_factor")
+    validate = setting_property("validate")
+    seed_dims = setting_property("seed_dims")
 
     @property
     def _clip_bounds(self):
@@ -205,7 +179,7 @@ class TRGClipPPOLoss(ClipPPOLoss):
         # computed from; the bounds KLToClip writes are read when present but, like the
         # advantage for ClipPPOLoss, not required (see KLToClip.out_keys)
         keys = list(self._in_keys)
-        for key in prob_module(self.actor_network).in_keys:
+        for key in self.bounds_source.prob_module.in_keys:
             if key not in keys:
                 keys.append(key)
         self._in_keys = keys
@@ -215,7 +189,7 @@ class TRGClipPPOLoss(ClipPPOLoss):
         if self._out_keys is None:
             keys = list(super().out_keys)
             if self.log_statistics:
-                keys.extend(_STAT_KEYS)
+                keys.extend(self.bounds_source.statistic_names)
             self._out_keys = keys
         return self._out_keys
 
@@ -229,152 +203,36 @@ class TRGClipPPOLoss(ClipPPOLoss):
             self._trg["dist"] = (out[1], out[0].detach().clone())
         return out
 
-    def _bounds(self, tensordict: TensorDictBase, old_dist, old_params, keys):
-        low_key, high_key = self.tensor_keys.log_low, self.tensor_keys.log_high
-        if low_key in keys and high_key in keys:
-            log_low, log_high = tensordict.get(low_key), tensordict.get(high_key)
-            return self._stored_bounds(tensordict, log_low, log_high)
-        if low_key in keys or high_key in keys:
-            raise KeyError(
-                f"the tensordict holds only one of the TRGPPO bounds {low_key!r} and "
-                f"{high_key!r}; KLToClip writes both (or remove both to have the loss "
-                f"compute them)."
-            )
-        if old_dist is None and old_params is None:
-            old_distribution(self.actor_network, tensordict)  # raises the KeyError
-        for name in ("action", "sample_log_prob"):
-            key = getattr(self.tensor_keys, name)
-            if key not in keys:
-                raise KeyError(
-                    f"TRGClipPPOLoss needs {name} at {key!r} to compute the clipping "
-                    f"bounds; set it with loss.set_keys({name}=...)."
-                )
-        action = tensordict.get(self.tensor_keys.action)
-        log_prob = tensordict.get(self.tensor_keys.sample_log_prob)
-        if old_params is not None:
-            # the stored loc/scale, whitened directly: no distribution is built
-            spec = self._gaussian
-            limits = spec.limits
-            if limits is not None and isinstance(limits[0], torch.Tensor):
-                limits = tuple(t.to(action.device) for t in limits)
-            z = whiten(action, *old_params, spec.squash, limits)
-            eps = self._host_epsilon()
-            delta, delta_max = self.delta, None
-            if isinstance(delta, str):  # "auto"
-                d = z.shape[-1]
-                delta = gaussian_auto_delta(eps, d, self.method, self.delta_side)
-                delta_max = gaussian_auto_delta_max(d, self.method, self.delta_side)
-            return gaussian_sample_log_bounds(
-                z, log_prob, delta, eps, self.method, self.validate,
-                truncate=self.truncate, anneal_factor=self.anneal_factor,
-                delta_max=delta_max,
-            )  # fmt: skip
-        advantage = None
-        if self.delta == "auto" and is_discrete(old_dist):
-            advantage = tensordict.get(self.tensor_keys.advantage, None)
-            if advantage is None:
-                self.value_estimator(
-                    tensordict,
-                    params=self._cached_critic_network_params_detached,
-                    target_params=self.target_critic_network_params,
-                )
-                advantage = tensordict.get(self.tensor_keys.advantage)
-        # truncated (or not) by trgppo_log_bounds itself
-        return trgppo_log_bounds(
-            old_dist, action, log_prob, self.delta, self.clip_epsilon, self.method,
-            advantage=advantage, validate=self.validate, delta_side=self.delta_side,
-            truncate=self.truncate, anneal_factor=self.anneal_factor,
-            seed_dims=self.seed_dims,
-        )  # fmt: skip
-
-    def _stored_bounds(self, tensordict, log_low, log_high):
-        low_key, high_key = self.tensor_keys.log_low, self.tensor_keys.log_high
-        batch_shape = tensordict.get(self.tensor_keys.sample_log_prob).shape
-        if log_low.shape != batch_shape or log_high.shape != batch_shape:
-            raise ValueError(
-                f"the TRGPPO bounds at {low_key!r}/{high_key!r} have shapes "
-                f"{tuple(log_low.shape)}/{tuple(log_high.shape)}, but the log-prob has shape "
-                f"{tuple(batch_shape)}; they must match (one bound per sample)."
-            )
-        if self.validate and not bool(torch.isfinite(log_low + log_high).all()):
-            raise ValueError(
-                f"the TRGPPO bounds at {low_key!r}/{high_key!r} hold NaN: whatever wrote "
-                f"them (KLToClip with validate=False?) was given a broken batch."
-            )
-        if not self.truncate:
-            return log_low.detach(), log_high.detach()
-        # idempotent for bounds KLToClip truncated with the same epsilon
-        return truncate_log_bounds(log_low.detach(), log_high.detach(), self._host_epsilon())
-
-    def _host_epsilon(self):
-        return host_epsilon(self.clip_epsilon)
+    def _advantage(self, tensordict):
+        # as ClipPPOLoss.forward computes it, on a shallow copy: the parent computes it
+        # again where it is missing, so its advantage_norm statistics update as usual
+        scratch = tensordict.clone(False)
+        self.value_estimator(
+            scratch,
+            params=self._cached_critic_network_params_detached,
+            target_params=self.target_critic_network_params,
+        )
+        return scratch.get(self.tensor_keys.advantage)
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        keys = tensordict.keys(True)
-        has_bounds = self.tensor_keys.log_low in keys and self.tensor_keys.log_high in keys
-        old_dist, old_params = None, None
-        # eager only: compiled, reading the distribution's parameters traces to a faster
-        # graph (measured, benchmarks/bench_loss_overhead.py)
-        fast = self._gaussian is not None and not torch.compiler.is_compiling()
-        if fast and (self.log_statistics or not has_bounds):
-            old_params = stored_gaussian_params(self.actor_network, tensordict, self._gaussian)
-        if old_params is None and (self.log_statistics or not has_bounds):
-            if not has_bounds:
-                # computing the bounds may run the value estimator: keep the input untouched
-                tensordict = tensordict.clone(False)
-            try:
-                old_dist = old_distribution(self.actor_network, tensordict)
-            except KeyError:
-                pass
-        log_low, log_high = self._bounds(tensordict, old_dist, old_params, keys)
-        low, high = log_low.unsqueeze(-1), log_high.unsqueeze(-1)
+        advantage = tensordict.get(self.tensor_keys.advantage, None)
+        if advantage is None:
+            advantage = functools.partial(self._advantage, tensordict)
+        bounds = self.bounds_source(
+            tensordict, self.tensor_keys, self.clip_epsilon, advantage=advantage
+        )
+        low, high = bounds.log_low.unsqueeze(-1), bounds.log_high.unsqueeze(-1)
         if torch.compiler.is_compiling():
             # fresh tensors, not views: torch.compile rejects outputs aliasing inputs here
             low, high = low.clone(), high.clone()
-        self._trg["bounds"] = (low, high)
+        self._trg["bounds"] = (low, high)  # what ClipPPOLoss clamps by (_clip_bounds)
         try:
             td_out = super().forward(tensordict)
             new_dist, log_weight = self._trg["dist"] or (None, None)
         finally:
             self._trg["bounds"] = None
             self._trg["dist"] = None
-        if not self.log_statistics:
-            return td_out
-        with torch.no_grad():
-            if new_dist is not None and old_params is not None:
-                kl = diag_gaussian_kl(*old_params, new_dist)
-            elif new_dist is not None and old_dist is not None:
-                kl = policy_kl(old_dist, new_dist)
-            else:
-                # unbiased per-sample estimate from samples of pi_old: r - 1 - log r
-                kl = torch.expm1(log_weight) - log_weight
-            td_out.update(_statistics(log_low, log_high, kl, self._host_epsilon(), self.seed_dims))
+        if self.log_statistics:
+            td_out.update(bounds.statistics(new_dist, log_weight))
         return td_out
-
-
-def _statistics(log_low, log_high, kl, clip_epsilon, seed_dims: int) -> dict:
-    # over the whole batch whatever its dimensions, per run for the seed dimensions: one
-    # number per statistic (per run)
-    lead = log_low.shape[:seed_dims]
-    log_low, log_high, kl = (t.reshape(*lead, -1) for t in (log_low, log_high, kl))
-    # stacked: at 64 samples each reduction is dispatch cost, not arithmetic
-    dtype = log_high.dtype
-    ratio_means = torch.stack([log_high, log_low]).exp().mean(-1)
-    maxes = torch.stack([log_high, log_low.neg(), kl.to(dtype)]).amax(-1)
-    extremes = maxes[:2].exp()
-    if isinstance(clip_epsilon, torch.Tensor):
-        eps = clip_epsilon.to(dtype)
-        wider = (log_high > torch.log1p(eps)) | (log_low < torch.log1p(-eps))
-    else:
-        lower, upper = _log_sides(float(clip_epsilon), dtype)  # as the truncation rounds
-        wider = (log_high > upper) | (log_low < lower)
-    return {
-        "clip_upper_mean": ratio_means[0],
-        "clip_upper_max": extremes[0],
-        "clip_lower_mean": ratio_means[1],
-        "clip_lower_min": extremes[1].reciprocal(),
-        "clip_wider_fraction": wider.to(dtype).mean(-1),
-        "kl_mean": kl.mean(-1).to(dtype),
-        "kl_max": maxes[2],
-    }

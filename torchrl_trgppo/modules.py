@@ -15,16 +15,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from torchrl_trgppo.bounds import (
-    check_seed_dims,
-    check_trgppo_settings,
-    default_truncate,
-    is_discrete,
-    old_distribution,
-    prob_module,
-    reject_composite,
-    trgppo_log_bounds,
-)
+from torchrl_trgppo.bounds import BoundsSettings, BoundsSource, setting_property
 
 __all__ = ["KLToClip"]
 
@@ -77,7 +68,8 @@ class KLToClip(TensorDictModuleBase):
             ``max(u, 1+eps)``. Defaults to ``None``: on, except for ``method="reference"``.
         anneal_factor (float): shrink every range towards 1 by this factor in ratio space,
             ``u <- 1 + (u-1) f``; the released code's Atari runs set the remaining share of
-            training before each batch. Defaults to 1 (no annealing). A plain attribute.
+            training before each batch. Defaults to 1 (no annealing). Every setting is an
+            attribute too, checked again when set.
         validate (bool): check the inputs for NaN/infinite values. Defaults to ``True``.
         seed_dims (int): leading batch dimensions that index independent runs, as for an
             actor with a leading seed dimension
@@ -146,30 +138,35 @@ class KLToClip(TensorDictModuleBase):
         seed_dims: int = 0,
     ):
         super().__init__()
-        self._prob_module = prob_module(actor_network)
-        reject_composite(self._prob_module)
-        check_trgppo_settings(delta, clip_epsilon, method, delta_side)
-        self.delta = delta
+        settings = BoundsSettings(
+            delta, method, delta_side, truncate, anneal_factor, validate, seed_dims,
+            clip_epsilon=clip_epsilon,
+        )  # fmt: skip
+        self.bounds_source = BoundsSource(actor_network, settings)
         if isinstance(clip_epsilon, torch.Tensor):
             # the same tensor, not a copy: a loss's annealed clip_epsilon buffer passed
             # here anneals these bounds too
             self.register_buffer("clip_epsilon", clip_epsilon, persistent=False)
         else:
             self.clip_epsilon = float(clip_epsilon)
-        self.method = method
-        self.delta_side = delta_side
-        self.truncate = default_truncate(method, truncate)
-        self.anneal_factor = float(anneal_factor)
-        self.validate = validate
-        self.seed_dims = check_seed_dims(seed_dims)
         self.tensor_keys = self._AcceptedKeys()
         keys = {}
+        module = self.bounds_source.prob_module
         try:
-            keys["sample_log_prob"] = self._prob_module.log_prob_key
-            keys["action"] = self._prob_module.dist_sample_keys[0]
+            keys["sample_log_prob"] = module.log_prob_key
+            keys["action"] = module.dist_sample_keys[0]
         except (AttributeError, IndexError):
             pass
         self.set_keys(**keys)
+
+    # the settings live in the bounds layer; these read and set them there (checked)
+    delta = setting_property("delta")
+    method = setting_property("method")
+    delta_side = setting_property("delta_side")
+    truncate = setting_property("truncate")
+    anneal_factor = setting_property("anneal_factor")
+    validate = setting_property("validate")
+    seed_dims = setting_property("seed_dims")
 
     def set_keys(self, **kwargs) -> KLToClip:
         """Change the tensordict keys, TorchRL style (see the class docstring)."""
@@ -189,7 +186,7 @@ class KLToClip(TensorDictModuleBase):
     @property
     def in_keys(self):
         keys = [
-            *self._prob_module.in_keys,
+            *self.bounds_source.prob_module.in_keys,
             self.tensor_keys.action,
             self.tensor_keys.sample_log_prob,
         ]
@@ -202,33 +199,10 @@ class KLToClip(TensorDictModuleBase):
         return [self.tensor_keys.log_low, self.tensor_keys.log_high]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        keys = tensordict.keys(True)
-        for name in ("action", "sample_log_prob"):
-            key = getattr(self.tensor_keys, name)
-            if key not in keys:
-                raise KeyError(
-                    f"KLToClip needs {name} at key {key!r}, which the tensordict does not "
-                    f"hold; point it elsewhere with KLToClip.set_keys({name}=...)."
-                )
-        dist = old_distribution(self._prob_module, tensordict)
-        log_prob = tensordict.get(self.tensor_keys.sample_log_prob)
-        advantage = None
-        if self.delta == "auto" and is_discrete(dist):
-            advantage = tensordict.get(self.tensor_keys.advantage, None)
-        log_low, log_high = trgppo_log_bounds(
-            dist,
-            tensordict.get(self.tensor_keys.action),
-            log_prob,
-            self.delta,
-            self.clip_epsilon,
-            self.method,
-            advantage=advantage,
-            validate=self.validate,
-            delta_side=self.delta_side,
-            truncate=self.truncate,
-            anneal_factor=self.anneal_factor,
-            seed_dims=self.seed_dims,
-        )
-        tensordict.set(self.tensor_keys.log_low, log_low)
-        tensordict.set(self.tensor_keys.log_high, log_high)
+        bounds = self.bounds_source(
+            tensordict, self.tensor_keys, self.clip_epsilon, stored=False, caller="KLToClip",
+            advantage=tensordict.get(self.tensor_keys.advantage, None),
+        )  # fmt: skip
+        tensordict.set(self.tensor_keys.log_low, bounds.log_low)
+        tensordict.set(self.tensor_keys.log_high, bounds.log_high)
         return tensordict

@@ -32,7 +32,7 @@ from torchrl.objectives import ClipPPOLoss, KLPENPPOLoss
 from torchrl.objectives.value import GAE
 
 from torchrl_trgppo import KLToClip, TRGClipPPOLoss, policy_kl
-from torchrl_trgppo.bounds import old_distribution
+from torchrl_trgppo.bounds import bound_statistics, old_distribution
 from torchrl_trgppo.experiments.checkpoint import save_checkpoint
 from torchrl_trgppo.experiments.collector import GymCollector, TorchRLCollector
 from torchrl_trgppo.experiments.config import (
@@ -56,6 +56,7 @@ from torchrl_trgppo.experiments.envs import (
 )
 from torchrl_trgppo.experiments.evaluate import Evaluator
 from torchrl_trgppo.experiments.models import build_actor_critic, build_seed_actor_critic
+from torchrl_trgppo.kl2clip import log_epsilon_sides
 
 __all__ = ["METRIC_FIELDS", "ConfigError", "Trainer", "clip_grad_norm_per_seed_"]
 
@@ -536,27 +537,19 @@ class Trainer:
 
     @torch.no_grad()
     def policy_stats(self, data, old_dist) -> dict[str, torch.Tensor]:
-        """Per seed: entropy, KL between the old and the updated policy, clipping ranges."""
+        """Per seed: entropy, KL between the old and the updated policy, clipping ranges
+        (the loss's own statistics, :func:`~torchrl_trgppo.bounds.bound_statistics`)."""
         n = self.num_seeds
         eps = float(self.cfg.algo.clip_epsilon)
         new_dist = self.actor.get_dist(data.clone(False))
-        kl = policy_kl(old_dist, new_dist).reshape(n, -1)
+        kl = policy_kl(old_dist, new_dist)
         if "clip_log_high" in data.keys():
-            high, low = data["clip_log_high"].reshape(n, -1), data["clip_log_low"].reshape(n, -1)
+            low, high = data["clip_log_low"], data["clip_log_high"]
         else:  # PPO's own constant range
-            high = torch.full(kl.shape, math.log1p(eps))
-            low = torch.full(kl.shape, math.log1p(-eps))
-        wider = (high > math.log1p(eps)) | (low < math.log1p(-eps))
-        return {
-            "entropy": new_dist.entropy().reshape(n, -1).mean(-1),
-            "kl_mean": kl.mean(-1),
-            "kl_max": kl.amax(-1),
-            "clip_upper_mean": high.exp().mean(-1),
-            "clip_upper_max": high.exp().amax(-1),
-            "clip_lower_mean": low.exp().mean(-1),
-            "clip_lower_min": low.exp().amin(-1),
-            "clip_wider_fraction": wider.float().mean(-1),
-        }
+            lower, upper = log_epsilon_sides(eps, kl.dtype)
+            low, high = torch.full(kl.shape, lower), torch.full(kl.shape, upper)
+        stats = bound_statistics(low.reshape(n, -1), high.reshape(n, -1), kl, eps, seed_dims=1)
+        return {"entropy": new_dist.entropy().reshape(n, -1).mean(-1), **stats}
 
     def _set_lr(self) -> float:
         lr = float(self.cfg.ppo.lr)
