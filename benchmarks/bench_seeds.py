@@ -38,9 +38,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from bench_throughput import SB3_SCRIPT, timed  # noqa: E402
 
 
-def train_cmd(
-    algo: str, frames: int, seeds: int, run_dir: Path, extra: tuple = ()
-) -> list[str]:
+def train_cmd(algo: str, frames: int, seeds: int, run_dir: Path, extra: tuple = ()) -> list[str]:
     return [sys.executable, str(ROOT / "examples" / "train.py"), "env=halfcheetah",
             f"algo={algo}", f"total_frames={frames}", f"num_seeds={seeds}", "threads=1",
             "logger=none", "progress=false", "eval.every=0",
