@@ -14,6 +14,9 @@ adds time, and the median):
   compiled ``ClipPPOLoss``.
 
     python benchmarks/bench_loss_overhead.py [--rounds 7] [--no-compile]
+
+``--quick`` (what ``.ci/run`` runs): two rounds of 10 calls, eager only; it checks that
+the script runs, its ratios mean little.
 """
 
 from __future__ import annotations
@@ -81,7 +84,10 @@ def main(argv=None) -> None:
     parser.add_argument("--calls", type=int, default=320, help="minibatches per round")
     parser.add_argument("--no-compile", action="store_true")
     parser.add_argument("--statistic", choices=("min", "median"), default="min", help="over rounds")
+    parser.add_argument("--quick", action="store_true", help="2 rounds of 10 calls, eager (CI)")
     args = parser.parse_args(argv)
+    if args.quick:
+        args.rounds, args.calls, args.no_compile = 2, 10, True
     torch.set_num_threads(1)
     actor, critic = make_actor_critic()
     batch = make_batch(actor)

@@ -11,7 +11,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from torchrl_trgppo.experiments import report
-from torchrl_trgppo.experiments.cli import CONFIG_DIR
+from torchrl_trgppo.experiments.config import CONFIG_DIR
 from torchrl_trgppo.experiments.trainer import Trainer
 
 

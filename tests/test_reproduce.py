@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
-from torchrl_trgppo.experiments.cli import CONFIG_DIR
+from torchrl_trgppo.experiments.config import CONFIG_DIR
 from torchrl_trgppo.experiments.trainer import Trainer
 
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "mujoco"

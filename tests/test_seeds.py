@@ -17,7 +17,7 @@ from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 
 from torchrl_trgppo import KLToClip, TRGClipPPOLoss
-from torchrl_trgppo.experiments.cli import CONFIG_DIR
+from torchrl_trgppo.experiments.config import CONFIG_DIR
 from torchrl_trgppo.experiments.models import build_actor_critic, build_seed_actor_critic
 from torchrl_trgppo.experiments.trainer import ConfigError, Trainer, clip_grad_norm_per_seed_
 
@@ -241,7 +241,7 @@ def test_a_batched_run_resumes_after_sigkill_without_duplicated_rows(tmp_path):
 def test_the_kl_penalty_adapts_one_beta_per_seed():
     import gymnasium as gym
 
-    from torchrl_trgppo.experiments.trainer import _SeedKLPENPPOLoss
+    from torchrl_trgppo.experiments.seed_losses import SeedKLPENPPOLoss as _SeedKLPENPPOLoss
 
     env = gym.make("Hopper-v5")
     actor, critic, _ = build_seed_actor_critic(

@@ -16,7 +16,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
-from torchrl_trgppo.experiments.cli import CONFIG_DIR
+from torchrl_trgppo.experiments.config import CONFIG_DIR
 from torchrl_trgppo.experiments.trainer import ConfigError, Trainer
 
 ROOT = Path(__file__).resolve().parents[1]

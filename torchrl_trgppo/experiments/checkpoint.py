@@ -1,14 +1,33 @@
-"""Checkpoints that lose nothing: atomic writes, data-only loads."""
+"""A run's checkpoint, all of it: what it holds, writing it atomically, loading it as data,
+checking a run directory and a resume against it, and restoring a trainer from it."""
 
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 from pathlib import Path
 
 import torch
 
-__all__ = ["load_checkpoint", "save_checkpoint"]
+from torchrl_trgppo.experiments.config import ConfigError, run_configuration
+from torchrl_trgppo.experiments.envs import load_normalization_state, normalization_state
+from torchrl_trgppo.experiments.metrics import truncate_csv
+
+__all__ = [
+    "CHECKPOINT",
+    "CHECKPOINT_VERSION",
+    "check_checkpoint_matches",
+    "check_run_dir",
+    "load_checkpoint",
+    "read_checkpoint",
+    "restore_trainer",
+    "save_checkpoint",
+    "trainer_state",
+]
+
+CHECKPOINT = "checkpoint.pt"
+CHECKPOINT_VERSION = 3  # 2: records the run's configuration; 3: seed-stacked networks
 
 
 def save_checkpoint(state: dict, path: str | os.PathLike) -> Path:
@@ -35,3 +54,124 @@ def load_checkpoint(path: str | os.PathLike) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
     return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def read_checkpoint(path: Path) -> dict:
+    """The checkpoint at ``path``, or a ConfigError that says in one line what is wrong."""
+    try:
+        state = load_checkpoint(path)
+    except Exception as err:  # truncated, empty, not a torch file, unsafe content...
+        raise ConfigError(
+            f"{path} is not a readable checkpoint ({type(err).__name__}: "
+            f"{str(err).splitlines()[0] if str(err) else 'no detail'}); delete it to start "
+            f"over."
+        ) from None
+    if not isinstance(state, dict) or "version" not in state:
+        raise ConfigError(f"{path} is not a checkpoint of this training app.")
+    if state["version"] < CHECKPOINT_VERSION or "config" not in state:
+        raise ConfigError(
+            f"{path} was written by an older version of this app (checkpoint version "
+            f"{state['version']}, this app writes {CHECKPOINT_VERSION}); it cannot be resumed "
+            f"safely: delete it to start over."
+        )
+    return state
+
+
+def check_checkpoint_matches(cfg, path: Path) -> None:
+    """A resume's settings are the checkpoint's, or a ConfigError naming each that differs."""
+    saved = _flatten(json.loads(read_checkpoint(path)["config"]))
+    now = _flatten(json.loads(json.dumps(run_configuration(cfg))))
+    diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+    if diff:
+        shown = ", ".join(
+            f"{k} (checkpoint {saved.get(k)!r}, now {now.get(k)!r})" for k in diff[:6]
+        )
+        more = f" and {len(diff) - 6} more" if len(diff) > 6 else ""
+        raise ConfigError(
+            f"resume=true under another configuration than the checkpoint in {path.parent} "
+            f"was written with: {shown}{more}. Resume with the run's own settings, or start "
+            f"a new run in another directory."
+        )
+
+
+def check_run_dir(cfg, run_dir: Path) -> None:
+    """A new run needs a directory without a checkpoint; a resume needs the run's own."""
+    run_dir = Path(run_dir)
+    if cfg.resume and not (run_dir / CHECKPOINT).is_file():
+        raise ConfigError(
+            f"resume=true but the run directory {run_dir} holds no {CHECKPOINT}; start a new "
+            f"run without resume, or point hydra.run.dir at the run to continue."
+        )
+    if not cfg.resume and (run_dir / CHECKPOINT).is_file():
+        # a new run here would later resume from (or overwrite) the earlier run's state
+        raise ConfigError(
+            f"the run directory {run_dir} holds an earlier run's {CHECKPOINT}: continue it "
+            f"with resume=true, or start the new run in another hydra.run.dir (or delete "
+            f"that directory)."
+        )
+    if cfg.resume:
+        check_checkpoint_matches(cfg, run_dir / CHECKPOINT)
+
+
+def trainer_state(trainer) -> dict:
+    """Everything a resume needs to go on exactly: parameters, optimiser, normalisation,
+    the running episodes, generators, counters, and the run's configuration."""
+    collector = trainer.collector
+    return {
+        "version": CHECKPOINT_VERSION,
+        "config": json.dumps(run_configuration(trainer.cfg), sort_keys=True),
+        "iteration": trainer.iteration,
+        "frames": trainer.frames,
+        "wall_time": trainer.wall_time,
+        "loss": trainer.loss.state_dict(),
+        "optimizer": trainer.optim.state_dict(),
+        "normalization": [normalization_state(env) for env in collector.envs],
+        "recent_returns": [
+            torch.tensor(list(r), dtype=torch.float64) for r in trainer.recent_returns
+        ],
+        "rng": [g.get_state() for g in trainer.generators],
+        # the episodes running now, to go on with them exactly (None: restart them)
+        "episodes": collector.episodes() if hasattr(collector, "episodes") else None,
+        "seed": int(trainer.cfg.seed),
+        "total_frames": trainer.total_frames,
+    }
+
+
+def restore_trainer(trainer, path: Path) -> None:
+    """Put ``trainer`` back in the state of the checkpoint at ``path`` (and each seed's
+    ``metrics.csv`` back to its rows up to it)."""
+    state = read_checkpoint(path)
+    trainer.loss.load_state_dict(state["loss"])
+    trainer.optim.load_state_dict(state["optimizer"])
+    trainer.iteration = int(state["iteration"])
+    trainer.frames = int(state["frames"])
+    trainer.wall_time = float(state["wall_time"])
+    for recent, saved in zip(trainer.recent_returns, state["recent_returns"]):
+        recent.extend(saved.tolist())
+    for g, rng in zip(trainer.generators, state["rng"]):
+        g.set_state(rng)
+    collector = trainer.collector
+    episodes = state.get("episodes", None)
+    if episodes is not None and hasattr(collector, "restore_episodes"):
+        collector.restore_episodes(episodes)  # an exact continuation
+    else:
+        # episodes that could not be captured (Atari, TorchRL's collectors, older
+        # checkpoints) are restarted, reproducibly
+        collector.set_seed([s + 7919 * trainer.iteration for s in trainer.seeds])
+    # after the episodes: restoring them resets the environments, which would move
+    # the running statistics
+    for env, norm in zip(collector.envs, state["normalization"]):
+        load_normalization_state(env, norm)
+    collector.frames = trainer.frames * trainer.num_seeds
+    for d in trainer.seed_dirs:
+        truncate_csv(d / "metrics.csv", trainer.iteration)

@@ -11,23 +11,17 @@ import json
 import sys
 from pathlib import Path
 
-CONFIG_DIR = str(Path(__file__).resolve().parents[2] / "configs")
+from torchrl_trgppo.experiments.config import CONFIG_DIR, register_resolvers, seed_dir
 
-
-def seed_dir(seed, num_seeds) -> str:
-    """A run's directory name: ``seed<k>``, or ``seeds<k>-<k+N-1>`` for ``num_seeds=N``
-    (which then holds ``seed<k>/`` ... for each seed)."""
-    seed, n = int(seed), int(num_seeds)
-    return f"seed{seed}" if n == 1 else f"seeds{seed}-{seed + n - 1}"
-
-
-def _register_resolvers() -> None:
-    from omegaconf import OmegaConf
-
-    OmegaConf.register_new_resolver("seed_dir", seed_dir, replace=True)
-
-
-_register_resolvers()
+__all__ = [
+    "CONFIG_DIR",
+    "bandit_main",
+    "make_logger",
+    "run_bandits",
+    "seed_dir",
+    "train",
+    "train_main",
+]
 
 
 def make_logger(cfg, run_dir: str):
@@ -71,6 +65,7 @@ def train(cfg) -> dict:
 def train_main() -> None:
     import hydra
 
+    register_resolvers()
     hydra.main(config_path=CONFIG_DIR, config_name="config", version_base=None)(train)()
 
 
@@ -144,6 +139,7 @@ def run_bandits(cfg) -> dict:
 def bandit_main() -> None:
     import hydra
 
+    register_resolvers()
     hydra.main(config_path=CONFIG_DIR, config_name="bandit", version_base=None)(run_bandits)()
 
 

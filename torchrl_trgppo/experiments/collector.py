@@ -24,10 +24,10 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictModule, TensorDictModule
 from torchrl.collectors import BaseCollector
 
-__all__ = ["GymCollector", "TorchRLCollector", "make_torchrl_env"]
+__all__ = ["GymCollector", "TorchRLCollector", "make_torchrl_env", "split_actor"]
 
 
-def _split_actor(actor):
+def split_actor(actor):
     """The actor's parameter network (a TensorDictModule) and its probabilistic module."""
     net, prob = None, None
     for module in actor.modules():
@@ -99,7 +99,7 @@ class GymCollector(BaseCollector):
             raise ValueError(f"generators: need one per seed ({n_seeds}), got {len(generators)}.")
         self.num_seeds = num_seeds
         self.generators = generators
-        self._net, self._prob = _split_actor(actor)
+        self._net, self._prob = split_actor(actor)
         cls = self._prob.distribution_class
         name = getattr(cls, "__name__", str(cls))
         if name not in ("Normal", "IndependentNormal", "Categorical"):

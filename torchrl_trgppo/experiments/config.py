@@ -8,29 +8,39 @@ DictConfig; ``configs/config.yaml`` documents every field); nothing here imports
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
-from torchrl_trgppo.experiments.checkpoint import load_checkpoint
 from torchrl_trgppo.kl2clip import DELTA_SIDES, GAUSSIAN_METHODS
 
 __all__ = [
     "BETA_UPDATES",
-    "CHECKPOINT",
-    "CHECKPOINT_VERSION",
+    "CONFIG_DIR",
     "ConfigError",
     "bounds_settings",
     "num_seeds",
     "protocol_settings",
-    "read_checkpoint",
+    "register_resolvers",
     "run_configuration",
+    "seed_dir",
     "validate_config",
 ]
 
-CHECKPOINT = "checkpoint.pt"
-CHECKPOINT_VERSION = 3  # 2: records the run's configuration; 3: seed-stacked networks
+#: the apps' configuration (``configs/`` at the repository root: install with ``pip install -e .``)
+CONFIG_DIR = str(Path(__file__).resolve().parents[2] / "configs")
+
 ALGO_LOSSES = ("trgppo", "ppo", "kl_penalty")
+
+
+def __getattr__(name):
+    # where these lived before checkpoint.py held all of a run's checkpoint logic
+    if name in ("CHECKPOINT", "CHECKPOINT_VERSION", "read_checkpoint"):
+        from torchrl_trgppo.experiments import checkpoint
+
+        return getattr(checkpoint, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 # when the KL penalty's beta is adapted: Schulman et al.'s once per iteration, or TorchRL's
 # KLPENPPOLoss after every minibatch
 BETA_UPDATES = ("iteration", "minibatch")
@@ -39,6 +49,21 @@ ADVANTAGE_NORMALIZATIONS = ("minibatch", "batch")
 DISCRETE_VARIANTS = ("text", "released_atari")
 # the released code's Atari runs (run.py:158-160)
 RELEASED_ATARI_DELTA = 0.001
+
+
+def seed_dir(seed, num_seeds) -> str:
+    """A run's directory name: ``seed<k>``, or ``seeds<k>-<k+N-1>`` for ``num_seeds=N``
+    (which then holds ``seed<k>/`` ... for each seed)."""
+    seed, n = int(seed), int(num_seeds)
+    return f"seed{seed}" if n == 1 else f"seeds{seed}-{seed + n - 1}"
+
+
+def register_resolvers() -> None:
+    """Register the OmegaConf resolver ``configs/config.yaml`` uses (``${seed_dir:...}``);
+    the apps call it before Hydra composes, idempotently."""
+    from omegaconf import OmegaConf
+
+    OmegaConf.register_new_resolver("seed_dir", seed_dir, replace=True)
 
 
 class ConfigError(ValueError):
@@ -140,8 +165,13 @@ def _check_num_seeds(cfg) -> None:
         )
 
 
-def validate_config(cfg, run_dir: Path) -> None:
-    """Check everything that can be checked before an environment starts."""
+def validate_config(cfg, run_dir: Path | None = None) -> None:
+    """Check every setting, by name, before an environment starts.
+
+    The run directory (an earlier run's checkpoint, a resume's) is checked by
+    :func:`~torchrl_trgppo.experiments.checkpoint.check_run_dir`; ``run_dir`` is accepted
+    and unused, for callers of the older signature.
+    """
     _check_types(cfg)
     _check_num_seeds(cfg)
     _check_env_id(str(cfg.env.id))
@@ -231,20 +261,6 @@ def validate_config(cfg, run_dir: Path) -> None:
         raise ConfigError(f"checkpoint_every must be positive, got {cfg.checkpoint_every}.")
     if cfg.env.kind not in ("mujoco", "classic", "atari"):
         raise ConfigError(f"env.kind must be mujoco, classic or atari, got {cfg.env.kind!r}.")
-    if cfg.resume and not (run_dir / CHECKPOINT).is_file():
-        raise ConfigError(
-            f"resume=true but the run directory {run_dir} holds no {CHECKPOINT}; start a new "
-            f"run without resume, or point hydra.run.dir at the run to continue."
-        )
-    if not cfg.resume and (run_dir / CHECKPOINT).is_file():
-        # a new run here would later resume from (or overwrite) the earlier run's state
-        raise ConfigError(
-            f"the run directory {run_dir} holds an earlier run's {CHECKPOINT}: continue it "
-            f"with resume=true, or start the new run in another hydra.run.dir (or delete "
-            f"that directory)."
-        )
-    if cfg.resume:
-        _check_checkpoint_matches(cfg, run_dir / CHECKPOINT)
 
 
 def run_configuration(cfg) -> dict:
@@ -268,53 +284,6 @@ def run_configuration(cfg) -> dict:
             out[group] = plain(cfg[group])
     out["collector"] = {"kind": cfg.collector.kind, "num_envs": int(cfg.collector.num_envs)}
     return out
-
-
-def _flatten(d: dict, prefix: str = "") -> dict:
-    out = {}
-    for k, v in d.items():
-        if isinstance(v, dict):
-            out.update(_flatten(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
-def read_checkpoint(path: Path) -> dict:
-    """The checkpoint at ``path``, or a ConfigError that says in one line what is wrong."""
-    try:
-        state = load_checkpoint(path)
-    except Exception as err:  # truncated, empty, not a torch file, unsafe content...
-        raise ConfigError(
-            f"{path} is not a readable checkpoint ({type(err).__name__}: "
-            f"{str(err).splitlines()[0] if str(err) else 'no detail'}); delete it to start "
-            f"over."
-        ) from None
-    if not isinstance(state, dict) or "version" not in state:
-        raise ConfigError(f"{path} is not a checkpoint of this training app.")
-    if state["version"] < CHECKPOINT_VERSION or "config" not in state:
-        raise ConfigError(
-            f"{path} was written by an older version of this app (checkpoint version "
-            f"{state['version']}, this app writes {CHECKPOINT_VERSION}); it cannot be resumed "
-            f"safely: delete it to start over."
-        )
-    return state
-
-
-def _check_checkpoint_matches(cfg, path: Path) -> None:
-    saved = _flatten(json.loads(read_checkpoint(path)["config"]))
-    now = _flatten(json.loads(json.dumps(run_configuration(cfg))))
-    diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
-    if diff:
-        shown = ", ".join(
-            f"{k} (checkpoint {saved.get(k)!r}, now {now.get(k)!r})" for k in diff[:6]
-        )
-        more = f" and {len(diff) - 6} more" if len(diff) > 6 else ""
-        raise ConfigError(
-            f"resume=true under another configuration than the checkpoint in {path.parent} "
-            f"was written with: {shown}{more}. Resume with the run's own settings, or start "
-            f"a new run in another directory."
-        )
 
 
 _MODERN = {

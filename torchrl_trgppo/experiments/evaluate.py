@@ -14,7 +14,7 @@ import math
 import numpy as np
 import torch
 
-from torchrl_trgppo.experiments.collector import _split_actor
+from torchrl_trgppo.experiments.collector import split_actor
 from torchrl_trgppo.experiments.envs import EnvSpec, frozen_normalization_view, make_gym_env
 
 __all__ = ["Evaluator"]
@@ -45,7 +45,7 @@ class Evaluator:
         self.envs = [make_gym_env(spec, seed) for seed in seeds]
         for env, train_env in zip(self.envs, train_envs):
             frozen_normalization_view(env, train_env)
-        self.net, _ = _split_actor(actor)
+        self.net, _ = split_actor(actor)
         self.seeds = list(seeds)
         self.episodes = episodes
         self.discrete = not hasattr(self.envs[0].action_space, "low")

@@ -34,7 +34,17 @@ from pathlib import Path
 
 import numpy as np
 
+from torchrl_trgppo.experiments.config import CONFIG_DIR
+from torchrl_trgppo.experiments.metrics import (
+    avg_return_last,
+    last_share_mean,
+    plot_learning_curve,
+    read_metrics,
+    summarize_metrics,
+    timesteps_to_threshold,
+)
 from torchrl_trgppo.experiments.statistics import (
+    estimates,
     plot_statistics,
     rliable_statistics,
     write_statistics,
@@ -60,62 +70,6 @@ THRESHOLDS = {
     "hopper": 3000.0,
     "walker2d": 3000.0,
 }
-
-
-def read_metrics(path: str | Path) -> dict[str, np.ndarray]:
-    """``metrics.csv`` as a dict of float arrays, one entry per column."""
-    with Path(path).open() as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
-        return {}
-    out = {}
-    for key in rows[0]:
-        vals = []
-        for r in rows:
-            try:
-                vals.append(float(r[key]))
-            except (TypeError, ValueError):
-                vals.append(math.nan)
-        out[key] = np.asarray(vals)
-    return out
-
-
-def avg_return_last(metrics: dict[str, np.ndarray], share: float = 0.4) -> float:
-    """Mean return of the last ``share`` of the training episodes (by count)."""
-    counts = np.nan_to_num(metrics.get("episodes", np.array([])), nan=0.0)
-    means = np.nan_to_num(metrics.get("episode_return", np.array([])), nan=0.0)
-    total = counts.sum()
-    if total == 0:
-        return math.nan
-    want = share * total
-    taken, acc = 0.0, 0.0
-    for c, m in zip(counts[::-1], means[::-1]):
-        if c == 0:
-            continue
-        w = min(c, want - taken)
-        acc += w * m
-        taken += w
-        if taken >= want:
-            break
-    return acc / taken
-
-
-def timesteps_to_threshold(metrics: dict[str, np.ndarray], threshold: float | None):
-    """First frame count with ``return_mean100 >= threshold``, else None."""
-    if threshold is None or "return_mean100" not in metrics:
-        return None
-    hit = np.nonzero(metrics["return_mean100"] >= threshold)[0]
-    return int(metrics["frames"][hit[0]]) if len(hit) else None
-
-
-def last_share_mean(values: np.ndarray, share: float = 0.4) -> float:
-    """Mean of the last ``share`` of a per-iteration curve (NaN entries skipped)."""
-    values = np.asarray(values, dtype=float)
-    n = len(values)
-    k = max(1, round(share * n)) if n else 0
-    tail = values[n - k :]
-    tail = tail[np.isfinite(tail)]
-    return float(tail.mean()) if len(tail) else math.nan
 
 
 def paper_style_metrics(curves, frames, threshold=None, share: float = 0.4) -> dict:
@@ -155,29 +109,6 @@ def paper_style_metrics(curves, frames, threshold=None, share: float = 0.4) -> d
     }
 
 
-def summarize_metrics(path: str | Path, total_frames: int | None = None, threshold=None) -> dict:
-    """The ``summary.json`` fields of one run."""
-    m = read_metrics(path)
-    if not m:
-        return {"frames": 0}
-    frames = int(m["frames"][-1])
-    wall = float(m["time_s"][-1])
-    return {
-        "frames": frames,
-        "iterations": len(m["frames"]),
-        "wall_time_s": wall,
-        "fps": frames / wall if wall > 0 else math.nan,
-        "avg_return_last40": avg_return_last(m, 0.4),
-        "final_return_mean100": float(m["return_mean100"][-1]),
-        "threshold": threshold,
-        "timesteps_to_threshold": timesteps_to_threshold(m, threshold),
-        "max_kl_mean": float(np.nanmean(m["kl_max"])),
-        "eval_return_last40": last_share_mean(m["eval_return"], 0.4)
-        if "eval_return" in m
-        else math.nan,
-    }
-
-
 def iqm_with_ci(
     values, reps: int = 2000, seed: int = 0, cell: tuple = ()
 ) -> tuple[float, float, float]:
@@ -188,39 +119,12 @@ def iqm_with_ci(
     """
     from rliable import metrics
 
-    from torchrl_trgppo.experiments.statistics import _estimates
-
     x = np.sort([v for v in values if v is not None and np.isfinite(v)]).astype(float)
     if len(x) < 2:
         return (float(x[0]) if len(x) else math.nan), math.nan, math.nan
-    point, ci = _estimates((seed, *cell), {"x": x[:, None]}, metrics.aggregate_iqm, reps=reps)
+    point, ci = estimates((seed, *cell), {"x": x[:, None]}, metrics.aggregate_iqm, reps=reps)
     lo, hi = np.asarray(ci["x"]).reshape(-1)[:2]
     return float(point["x"]), float(lo), float(hi)
-
-
-def plot_learning_curve(metrics_csv, out_png, title: str = "", threshold=None) -> None:
-    """Return (per iteration and mean of 100 episodes) against frames."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    m = read_metrics(metrics_csv)
-    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
-    if m:
-        ax.plot(
-            m["frames"], m["episode_return"], alpha=0.3, lw=0.8, label="episodes this iteration"
-        )
-        ax.plot(m["frames"], m["return_mean100"], lw=1.6, label="mean of last 100 episodes")
-    if threshold is not None:
-        ax.axhline(threshold, ls="--", c="gray", lw=0.8, label="paper threshold")
-    ax.set_xlabel("frames")
-    ax.set_ylabel("episode return")
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out_png)
-    plt.close(fig)
 
 
 # ------------------------------------------------------------------------------ harness
@@ -252,7 +156,8 @@ def _run_identity(run_dir: Path) -> dict | None:
             return None
         return {"env": s["env"], "algo": s["algo"], "seed": int(s["seed"]),
                 "protocol": s.get("protocol", "modern"),
-                "total_frames": s.get("total_frames")}  # fmt: skip
+                "total_frames": s.get("total_frames"),
+                "machine": s.get("machine")}  # fmt: skip
     # a committed results tree: [<protocol>/]<env>/<algo>/seed<k>/metrics.csv
     try:
         seed = int(run_dir.name.removeprefix("seed"))
@@ -261,7 +166,24 @@ def _run_identity(run_dir: Path) -> dict | None:
     above = run_dir.parent.parent.parent.name
     protocol = above if above in PROTOCOLS else "modern"
     return {"env": run_dir.parent.parent.name, "algo": run_dir.parent.name, "seed": seed,
-            "protocol": protocol, "total_frames": None}  # fmt: skip
+            "protocol": protocol, "total_frames": None,
+            "machine": _committed_machine(run_dir)}  # fmt: skip
+
+
+def _committed_machine(run_dir: Path) -> str | None:
+    # a committed tree keeps each run's machine beside its metrics (--copy-metrics writes
+    # it from the run's summary.json)
+    path = run_dir / "machine.txt"
+    return path.read_text().strip() or None if path.is_file() else None
+
+
+def machines_line(runs: list[dict]) -> str:
+    """Where the runs ran, from their own records: each machine with its run count."""
+    counts: dict[str, int] = {}
+    for r in runs:
+        name = r.get("machine") or "a machine the run did not record"
+        counts[name] = counts.get(name, 0) + 1
+    return "; ".join(f"{name} ({n} runs)" for name, n in sorted(counts.items()))
 
 
 def find_runs(root: str | Path) -> list[dict]:
@@ -545,8 +467,9 @@ def write_readme(runs: list[dict], out: Path, table: str, command: str | None = 
             )
     text = f"""# MuJoCo results, measured here
 
-{len(runs)} runs ({len(counts)} task x algorithm cells) of {frames_s} frames, on a 2-core
-CPU (`configs/config.yaml`; `protocol` modern or paper, `configs/protocol/`). Regenerate:
+{len(runs)} runs ({len(counts)} task x algorithm cells) of {frames_s} frames
+(`configs/config.yaml`; `protocol` modern or paper, `configs/protocol/`), on
+{machines_line(runs)}. Regenerate:
 
 ```bash
 {command or DEFAULT_COMMAND}
@@ -631,6 +554,8 @@ def report(runs_dir, out_dir, copy_metrics: bool = False, command: str | None = 
             if dest.resolve() != Path(r["path"]).resolve():
                 dest.parent.mkdir(parents=True, exist_ok=True)
                 dest.write_bytes(Path(r["path"]).read_bytes())
+                if r.get("machine"):
+                    (dest.parent / "machine.txt").write_text(r["machine"] + "\n")
     write_summary_csv(runs, out)
     table = write_table(runs, out)
     plot_figures(runs, out)
@@ -647,8 +572,6 @@ def report(runs_dir, out_dir, copy_metrics: bool = False, command: str | None = 
 def _env_ids() -> dict[str, str]:
     """Task name -> gymnasium id, from ``configs/env``."""
     from omegaconf import OmegaConf
-
-    from torchrl_trgppo.experiments.cli import CONFIG_DIR
 
     return {
         path.stem: str(OmegaConf.load(path).env.id)

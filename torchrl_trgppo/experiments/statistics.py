@@ -73,7 +73,7 @@ def _scores_by_seed(runs, protocol, env, algo) -> np.ndarray:
     return np.array([r["avg_return_last40"] for r in mine], dtype=float)
 
 
-def _estimates(cell: tuple, *args, **kwargs):
+def estimates(cell: tuple, *args, **kwargs):
     """``rly.get_interval_estimates`` with a bootstrap stream of the cell's own, so a
     cell's intervals depend on its own runs only, the same on every run of the report.
 
@@ -136,7 +136,7 @@ def rliable_statistics(runs: list[dict], env_ids: dict[str, str], reps: int = 20
                     continue
                 entry = {"runs": len(x)}
                 if len(x) > 1:
-                    point, ci = _estimates(
+                    point, ci = estimates(
                         (seed, protocol, env, algo),
                         {algo: x[:, None]},
                         lambda s: np.array([metrics.aggregate_iqm(s), metrics.aggregate_mean(s)]),
@@ -155,7 +155,7 @@ def rliable_statistics(runs: list[dict], env_ids: dict[str, str], reps: int = 20
                 if len(x) < 2 or len(base) < 2:
                     continue
                 key = f"{algo},{baseline}"
-                point, ci = _estimates(
+                point, ci = estimates(
                     (seed, protocol, env, key),
                     {key: (x[:, None], base[:, None])},
                     metrics.probability_of_improvement,
@@ -186,7 +186,7 @@ def rliable_statistics(runs: list[dict], env_ids: dict[str, str], reps: int = 20
                 algo_tasks[algo] = tasks_n
                 matrices[algo] = _normalised(mine, protocol, norm, algo, tasks_n, n)
         if matrices:
-            point, ci = _estimates(
+            point, ci = estimates(
                 (seed, protocol, "aggregate"),
                 matrices,
                 lambda s: np.array([metrics.aggregate_iqm(s), metrics.aggregate_mean(s)]),
@@ -209,7 +209,7 @@ def rliable_statistics(runs: list[dict], env_ids: dict[str, str], reps: int = 20
                 n = min(len(_scores(mine, protocol, e, algo)) for e in tasks_n)
                 n_base = min(len(_scores(mine, protocol, e, baseline)) for e in tasks_n)
                 key = f"{algo},{baseline}"
-                point, ci = _estimates(
+                point, ci = estimates(
                     (seed, protocol, "aggregate", key),
                     {
                         key: (
