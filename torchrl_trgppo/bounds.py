@@ -52,6 +52,7 @@ from torchrl_trgppo.kl2clip import (
 __all__ = [
     "STATISTICS",
     "Bounds",
+    "BoundsAttributes",
     "BoundsSettings",
     "BoundsSource",
     "StoredGaussian",
@@ -71,7 +72,6 @@ __all__ = [
     "prob_module",
     "reject_composite",
     "resolve_delta",
-    "setting_property",
     "squash_limits",
     "stored_gaussian",
     "stored_gaussian_params",
@@ -467,10 +467,7 @@ class BoundsSettings:
         return isinstance(self.delta, str)
 
 
-def setting_property(name: str) -> property:
-    """A module attribute that reads and sets one of its ``bounds_source``'s
-    :class:`BoundsSettings` (set: the settings replaced, and checked again)."""
-
+def _setting_property(name: str) -> property:
     def get(self):
         return getattr(self.bounds_source.settings, name)
 
@@ -479,6 +476,20 @@ def setting_property(name: str) -> property:
         source.settings = dataclasses.replace(source.settings, **{name: value})
 
     return property(get, set_, doc=f"The bounds' ``{name}`` (:class:`BoundsSettings`).")
+
+
+class BoundsAttributes:
+    """The :class:`BoundsSettings` of a module's ``bounds_source`` as its attributes
+    (``loss.delta``, ``kl_to_clip.anneal_factor = 0.5``, ...): read there, and set there
+    by replacing the settings, which checks them again."""
+
+    delta = _setting_property("delta")
+    method = _setting_property("method")
+    delta_side = _setting_property("delta_side")
+    truncate = _setting_property("truncate")
+    anneal_factor = _setting_property("anneal_factor")
+    validate = _setting_property("validate")
+    seed_dims = _setting_property("seed_dims")
 
 
 # --------------------------------------------------------------------------------------

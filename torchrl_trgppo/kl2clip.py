@@ -27,6 +27,13 @@ Public functions:
 * :func:`truncate_log_bounds` -- PPO's truncation.
 * :func:`bernoulli_kl`, :func:`gaussian_family_kl` -- the divergences the bounds solve for,
   exposed for checks and plots.
+
+The file reads in sections: the discrete actions; the diagonal Gaussian's optimal family,
+the root solver its methods share, ``method="exact"`` (and ``"isotropic"``),
+``method="reference"``, the Gaussian entry points; the truncation. One file, not one per
+method: both Gaussian methods solve along a one-parameter family with the same
+safeguarded Newton iteration and constants, which separate files would share as private
+names across modules.
 """
 
 from __future__ import annotations
@@ -371,7 +378,7 @@ def discrete_delta_from_epsilon(
 
 
 # --------------------------------------------------------------------------------------
-# Diagonal Gaussian actions
+# Diagonal Gaussian actions: the optimal family
 # --------------------------------------------------------------------------------------
 
 
@@ -437,59 +444,9 @@ def _constants(dtype: torch.dtype, device) -> _Constants:
     return consts
 
 
-def _gaussian_kl2_and_slope(t: torch.Tensor, z2: torch.Tensor, c: _Constants):
-    """``(2 KL(tau), 2 tau KL'(tau))`` along the exact family, ``t = tau[..., None]``;
-    both results keep that trailing dimension of size 1.
-
-    With ``w_i = tau z_i^2`` and ``u_i = 1 + w_i``:
-    ``2 KL = d (log(1-tau) + tau/(1-tau)) + sum_i (log1p(w_i) - w_i/u_i)`` (each bracket
-    is ``O(tau^2)`` and written so that it keeps its digits at small tau) and
-    ``2 tau KL' = tau^2 (d/(1-tau)^2 + sum_i (z_i^2/u_i)^2)``.
-    """
-    w = t * z2
-    u = w + c.one
-    per_dim = (torch.log1p(w) - w / u).sum(-1, keepdim=True)
-    xr = z2 / u
-    q = (c.one - t).reciprocal()
-    d = z2.shape[-1]
-    kl2 = torch.add(per_dim, torch.log1p(-t) + t * q, alpha=d)
-    slope = torch.addcmul((xr * xr).sum(-1, keepdim=True), q, q, value=d) * (t * t)
-    return kl2, slope
-
-
-def _gaussian_family_log_ratio(tau: torch.Tensor, z2: torch.Tensor, c: _Constants):
-    # log r = sum_i -1/2 log((1-tau)(1+tau z_i^2)) + 1/2 z_i^2 tau (1+z_i^2)/(1+tau z_i^2)
-    t = tau.unsqueeze(-1)
-    w = t * z2
-    per_dim = (w * (z2 + c.one) / (w + c.one) - torch.log1p(w)).sum(-1)
-    return torch.add(per_dim, torch.log1p(-tau), alpha=-z2.shape[-1]) * c.half
-
-
-def _reverse_family_kl2_and_slope(t: torch.Tensor, a2: torch.Tensor, c: _Constants):
-    """``(2 KL, 2 tau KL')`` of ``KL(new || old)`` along the released code's 1-D family,
-    ``t = tau[..., None]``, keeping that trailing dimension.
-
-    Old policy N(0, 1), new N(m, v); the Lagrangian of ``max/min log r`` subject to
-    ``KL(new || old) = (v + m^2 - 1 - log v) / 2 <= delta`` gives ``m = tau a`` and
-    ``v = (1 - tau)(1 + tau (1 - tau) a^2)``. ``v - 1 = tau((1-tau)^2 a^2 - 1)`` is
-    formed directly so that ``v - 1 - log v`` keeps its digits at small delta.
-    """
-    one_m_t = c.one - t
-    vm1 = t * (one_m_t * one_m_t * a2 - c.one)
-    ta2 = t * a2
-    kl2 = (vm1 - torch.log1p(vm1) + t * ta2).sum(-1, keepdim=True)
-    dv = one_m_t * (one_m_t - t) * a2 - (c.one + ta2 * one_m_t)
-    slope = (t * (dv * vm1 / (vm1 + c.one) + c.two * ta2)).sum(-1, keepdim=True)
-    return kl2, slope
-
-
-def _reverse_family_log_ratio(tau: torch.Tensor, a2: torch.Tensor, c: _Constants):
-    t = tau.unsqueeze(-1)
-    one_m_t = c.one - t
-    ta2 = t * a2
-    w = ta2 * one_m_t + c.one
-    vm1 = t * (one_m_t * one_m_t * a2 - c.one)
-    return ((ta2 * (one_m_t * a2 + c.one) / w - torch.log1p(vm1)) * c.half).sum(-1)
+# --------------------------------------------------------------------------------------
+# The root solver both Gaussian methods share (safeguarded Newton on log KL in the odds)
+# --------------------------------------------------------------------------------------
 
 
 # Step size cap of the Newton iteration in eta (a factor e^4 in the odds |tau| / p).
@@ -546,6 +503,39 @@ def _family_roots(
         step = (excess / (slope * (c.one - y))).clamp(-_MAX_ETA_STEP, _MAX_ETA_STEP)
         eta = eta - step
     return (signed_ends * torch.sigmoid(eta)).squeeze(-1)
+
+
+# --------------------------------------------------------------------------------------
+# method="exact" (and "isotropic": the same family at the reduced z): KL(old || new)
+# --------------------------------------------------------------------------------------
+
+
+def _gaussian_kl2_and_slope(t: torch.Tensor, z2: torch.Tensor, c: _Constants):
+    """``(2 KL(tau), 2 tau KL'(tau))`` along the exact family, ``t = tau[..., None]``;
+    both results keep that trailing dimension of size 1.
+
+    With ``w_i = tau z_i^2`` and ``u_i = 1 + w_i``:
+    ``2 KL = d (log(1-tau) + tau/(1-tau)) + sum_i (log1p(w_i) - w_i/u_i)`` (each bracket
+    is ``O(tau^2)`` and written so that it keeps its digits at small tau) and
+    ``2 tau KL' = tau^2 (d/(1-tau)^2 + sum_i (z_i^2/u_i)^2)``.
+    """
+    w = t * z2
+    u = w + c.one
+    per_dim = (torch.log1p(w) - w / u).sum(-1, keepdim=True)
+    xr = z2 / u
+    q = (c.one - t).reciprocal()
+    d = z2.shape[-1]
+    kl2 = torch.add(per_dim, torch.log1p(-t) + t * q, alpha=d)
+    slope = torch.addcmul((xr * xr).sum(-1, keepdim=True), q, q, value=d) * (t * t)
+    return kl2, slope
+
+
+def _gaussian_family_log_ratio(tau: torch.Tensor, z2: torch.Tensor, c: _Constants):
+    # log r = sum_i -1/2 log((1-tau)(1+tau z_i^2)) + 1/2 z_i^2 tau (1+z_i^2)/(1+tau z_i^2)
+    t = tau.unsqueeze(-1)
+    w = t * z2
+    per_dim = (w * (z2 + c.one) / (w + c.one) - torch.log1p(w)).sum(-1)
+    return torch.add(per_dim, torch.log1p(-tau), alpha=-z2.shape[-1]) * c.half
 
 
 def _gaussian_start(
@@ -636,6 +626,38 @@ def _gaussian_root_log_ratio(tau: torch.Tensor, z2: torch.Tensor, delta, c: _Con
     return (tau * inner).mul_(0.5).sub_(delta)
 
 
+# --------------------------------------------------------------------------------------
+# method="reference": the released code's reverse KL(new || old) along its family
+# --------------------------------------------------------------------------------------
+
+
+def _reverse_family_kl2_and_slope(t: torch.Tensor, a2: torch.Tensor, c: _Constants):
+    """``(2 KL, 2 tau KL')`` of ``KL(new || old)`` along the released code's 1-D family,
+    ``t = tau[..., None]``, keeping that trailing dimension.
+
+    Old policy N(0, 1), new N(m, v); the Lagrangian of ``max/min log r`` subject to
+    ``KL(new || old) = (v + m^2 - 1 - log v) / 2 <= delta`` gives ``m = tau a`` and
+    ``v = (1 - tau)(1 + tau (1 - tau) a^2)``. ``v - 1 = tau((1-tau)^2 a^2 - 1)`` is
+    formed directly so that ``v - 1 - log v`` keeps its digits at small delta.
+    """
+    one_m_t = c.one - t
+    vm1 = t * (one_m_t * one_m_t * a2 - c.one)
+    ta2 = t * a2
+    kl2 = (vm1 - torch.log1p(vm1) + t * ta2).sum(-1, keepdim=True)
+    dv = one_m_t * (one_m_t - t) * a2 - (c.one + ta2 * one_m_t)
+    slope = (t * (dv * vm1 / (vm1 + c.one) + c.two * ta2)).sum(-1, keepdim=True)
+    return kl2, slope
+
+
+def _reverse_family_log_ratio(tau: torch.Tensor, a2: torch.Tensor, c: _Constants):
+    t = tau.unsqueeze(-1)
+    one_m_t = c.one - t
+    ta2 = t * a2
+    w = ta2 * one_m_t + c.one
+    vm1 = t * (one_m_t * one_m_t * a2 - c.one)
+    return ((ta2 * (one_m_t * a2 + c.one) / w - torch.log1p(vm1)) * c.half).sum(-1)
+
+
 def _reverse_roots(a2: torch.Tensor, delta: torch.Tensor, steps: int) -> torch.Tensor:
     # v = 0 at tau = (1 - sqrt(1 + 4/a^2))/2, written without cancellation; at a = 0 the
     # family has no pole below: v = 1 - tau grows and KL ~ (-tau - log(1 - tau))/2.
@@ -646,6 +668,11 @@ def _reverse_roots(a2: torch.Tensor, delta: torch.Tensor, steps: int) -> torch.T
     ends, signed_ends = _family_ends(p_low, c)
     eta = _quadratic_start(a2, delta.unsqueeze(-1) if delta.ndim else delta, ends, c)
     return _family_roots(_reverse_family_kl2_and_slope, a2, delta, signed_ends, eta, steps)
+
+
+# --------------------------------------------------------------------------------------
+# The Gaussian entry points
+# --------------------------------------------------------------------------------------
 
 
 def gaussian_log_bounds(

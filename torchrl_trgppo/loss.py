@@ -11,12 +11,12 @@ from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives import ClipPPOLoss
 
-from torchrl_trgppo.bounds import BoundsSettings, BoundsSource, setting_property
+from torchrl_trgppo.bounds import BoundsAttributes, BoundsSettings, BoundsSource
 
 __all__ = ["TRGClipPPOLoss"]
 
 
-class TRGClipPPOLoss(ClipPPOLoss):
+class TRGClipPPOLoss(BoundsAttributes, ClipPPOLoss):
     """Trust Region-Guided PPO loss (Wang et al., NeurIPS 2019), a drop-in ``ClipPPOLoss``.
 
     PPO clips the ratio :math:`r_t = \\pi(a_t|s_t)/\\pi_{old}(a_t|s_t)` to the constant
@@ -154,15 +154,6 @@ class TRGClipPPOLoss(ClipPPOLoss):
         self._trg = {"bounds": None, "dist": None}
         self.log_statistics = log_statistics
         super().__init__(actor_network, critic_network, clip_epsilon=clip_epsilon, **kwargs)
-
-    # the settings live in the bounds layer; these read and set them there (checked)
-    delta = setting_property("delta")
-    method = setting_property("method")
-    delta_side = setting_property("delta_side")
-    truncate = setting_property("truncate")
-    anneal_factor = setting_property("anneal_factor")
-    validate = setting_property("validate")
-    seed_dims = setting_property("seed_dims")
 
     @property
     def _clip_bounds(self):

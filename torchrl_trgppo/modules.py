@@ -15,12 +15,12 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 
-from torchrl_trgppo.bounds import BoundsSettings, BoundsSource, setting_property
+from torchrl_trgppo.bounds import BoundsAttributes, BoundsSettings, BoundsSource
 
 __all__ = ["KLToClip"]
 
 
-class KLToClip(TensorDictModuleBase):
+class KLToClip(BoundsAttributes, TensorDictModuleBase):
     """Writes TRGPPO's per-sample clipping range into a collected batch.
 
     For every sample it reads the behaviour policy's stored distribution parameters, the
@@ -158,15 +158,6 @@ class KLToClip(TensorDictModuleBase):
         except (AttributeError, IndexError):
             pass
         self.set_keys(**keys)
-
-    # the settings live in the bounds layer; these read and set them there (checked)
-    delta = setting_property("delta")
-    method = setting_property("method")
-    delta_side = setting_property("delta_side")
-    truncate = setting_property("truncate")
-    anneal_factor = setting_property("anneal_factor")
-    validate = setting_property("validate")
-    seed_dims = setting_property("seed_dims")
 
     def set_keys(self, **kwargs) -> KLToClip:
         """Change the tensordict keys, TorchRL style (see the class docstring)."""

@@ -22,6 +22,7 @@ __all__ = [
     "TIMING_FIELDS",
     "MetricsLog",
     "avg_return_last",
+    "iteration_rows",
     "last_share_mean",
     "machine",
     "plot_learning_curve",
@@ -62,6 +63,39 @@ METRIC_FIELDS = [
 ]
 #: the columns that are wall-clock times, which no two runs share
 TIMING_FIELDS = ("fps", "time_s", "collect_s", "prepare_s", "update_s")
+
+
+def iteration_rows(data, per_seed: dict, recent_returns, iteration: int, frames: int,
+                   common: dict) -> list[dict]:  # fmt: skip
+    """One ``metrics.csv`` row per seed of an iteration's ``[seed, sample]`` batch.
+
+    Args:
+        data: the batch, read for the episodes that ended in it (``("next", "done")``,
+            ``("next", "episode_return")``).
+        per_seed: each column's per-seed values (tensors ``[N]`` or lists).
+        recent_returns: each seed's deque of its last 100 episode returns, extended here.
+        iteration, frames: the counters after this iteration (frames per seed).
+        common: the columns every seed shares (learning rate, timings).
+    """
+    n = len(recent_returns)
+    done = data["next", "done"].reshape(n, -1)
+    returns = data["next", "episode_return"].reshape(n, -1)
+    columns = {k: v.tolist() if hasattr(v, "tolist") else list(v) for k, v in per_seed.items()}
+    rows = []
+    for k in range(n):
+        finished = returns[k][done[k]].tolist()
+        recent_returns[k].extend(finished)
+        recent = recent_returns[k]
+        rows.append({
+            "iteration": iteration,
+            "frames": frames,
+            "episode_return": float(np.mean(finished)) if finished else math.nan,
+            "return_mean100": float(np.mean(recent)) if recent else math.nan,
+            "episodes": len(finished),
+            **{name: values[k] for name, values in columns.items()},
+            **common,
+        })  # fmt: skip
+    return rows
 
 
 class MetricsLog:

@@ -14,6 +14,7 @@ loss and the ``KLToClip`` call. Every tensor carries the seed dimension first
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import signal
@@ -37,7 +38,12 @@ from torchrl_trgppo.experiments.checkpoint import (
     trainer_state,
 )
 from torchrl_trgppo.experiments.config import ConfigError, num_seeds, validate_config
-from torchrl_trgppo.experiments.metrics import METRIC_FIELDS, MetricsLog, write_summary
+from torchrl_trgppo.experiments.metrics import (
+    METRIC_FIELDS,
+    MetricsLog,
+    iteration_rows,
+    write_summary,
+)
 from torchrl_trgppo.experiments.seed_losses import (
     PerSeedClipFraction,
     SeedKLPENPPOLoss,
@@ -81,17 +87,10 @@ class Trainer:
         self.total_frames = int(cfg.total_frames)  # per seed
         self.stop_at = int(cfg.stop_at_frames) if cfg.stop_at_frames is not None else None
         self.frames_per_batch = int(cfg.ppo.frames_per_batch)  # per seed
+        # the parts as attributes: trainer.collector, .actor, .loss, .kl_to_clip, .optim, ...
         parts = build(cfg, self.run_dir)
-        self.parts, self.protocol, self.spec = parts, parts.protocol, parts.spec
-        self.actor, self.critic, self.generators = parts.actor, parts.critic, parts.generators
-        self.collector, self.env_groups, self.evaluator = (
-            parts.collector, parts.env_groups, parts.evaluator,
-        )  # fmt: skip
-        self.gae, self.loss, self.kl_to_clip = parts.gae, parts.loss, parts.kl_to_clip
-        self.optim, self.buffers = parts.optim, parts.buffers
-        self.anneal_bounds, self.batch_advantage_norm = (
-            parts.anneal_bounds, parts.batch_advantage_norm,
-        )  # fmt: skip
+        for part in dataclasses.fields(parts):
+            setattr(self, part.name, getattr(parts, part.name))
         self.loss_fn = torch.compile(self.loss) if bool(cfg.compile) else self.loss
         self.params = list(self.loss.parameters())
         ev = cfg.get("eval", None)
@@ -135,7 +134,9 @@ class Trainer:
                     timing = {"fps": data.numel() / (time.perf_counter() - t0),
                               "time_s": self.wall_time, "collect_s": t1 - t0,
                               "prepare_s": t2 - t1, "update_s": t3 - t2}  # fmt: skip
-                    rows = self._rows(data, stats, losses, lr, eval_returns, timing)
+                    per_seed = {**stats, **losses, "eval_return": eval_returns}
+                    rows = iteration_rows(data, per_seed, self.recent_returns, self.iteration,
+                                          self.frames, {"lr": lr, **timing})  # fmt: skip
                     log.write(rows, self.frames)  # log
                     bar.update(self.frames_per_batch)
                     bar.set_postfix(ret=_mean_return(rows), refresh=False)  # tqdm shows frames/s
@@ -268,29 +269,6 @@ class Trainer:
         if self.evaluator is not None and self.iteration % self.eval_every == 0:
             return self.evaluator(self.iteration)
         return [math.nan] * self.num_seeds
-
-    def _rows(self, data, stats, losses, lr, eval_returns, timing) -> list[dict]:
-        """One metrics row per seed."""
-        done = data["next", "done"].reshape(self.num_seeds, -1)
-        returns = data["next", "episode_return"].reshape(self.num_seeds, -1)
-        per_seed = {k: v.tolist() for k, v in {**stats, **losses}.items()}
-        rows = []
-        for k in range(self.num_seeds):
-            finished = returns[k][done[k]].tolist()
-            self.recent_returns[k].extend(finished)
-            recent = self.recent_returns[k]
-            rows.append({
-                "iteration": self.iteration,
-                "frames": self.frames,
-                "episode_return": float(np.mean(finished)) if finished else math.nan,
-                "return_mean100": float(np.mean(recent)) if recent else math.nan,
-                "episodes": len(finished),
-                "eval_return": eval_returns[k],
-                **{name: values[k] for name, values in per_seed.items()},
-                "lr": lr,
-                **timing,
-            })  # fmt: skip
-        return rows
 
     # -- checkpoint, signals and the end of a run --------------------------------------------
     def save(self) -> Path:
