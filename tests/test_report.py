@@ -259,3 +259,16 @@ def test_the_aggregate_takes_the_first_seeds_of_a_task_with_more():
     first = (np.array(hopper[:10]) - norm["random"]) / (norm["ppo"] - norm["random"])
     expected = (first.mean() + 1.0) / 2  # Swimmer's ten runs average to exactly 1
     assert s["aggregate"]["ppo"]["normalised_mean"][0] == pytest.approx(expected)
+
+
+def test_the_report_names_the_machines_the_runs_recorded(tmp_path):
+    """The README's machine line comes from the runs: each machine a run's summary.json
+    (or a committed run's machine.txt) names, with its count; runs without one say so."""
+    run = tmp_path / "hopper" / "ppo" / "seed0"
+    run.mkdir(parents=True)
+    (run / "machine.txt").write_text("Some CPU, 2 cores\n")
+    assert report._committed_machine(run) == "Some CPU, 2 cores"
+    runs = [{"machine": "Some CPU, 2 cores"}] * 2 + [{"machine": None}]
+    assert report.machines_line(runs) == (
+        "Some CPU, 2 cores (2 runs); machines the runs did not record (1 runs)"
+    )

@@ -91,6 +91,8 @@ def test_a_few_iterations_end_to_end(tmp_path, env, algo):
         assert float(table[-1]["clip_upper_max"]) > 1.2
     for name in ("summary.json", "learning_curve.png", "checkpoint.pt"):
         assert (tmp_path / name).is_file()
+    # the run records where it ran, which the report states (no machine hard-coded there)
+    assert f"{os.cpu_count()} cores, torch {torch.__version__}" in summary["machine"]
     state = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
     assert state["frames"] == 768 and state["iteration"] == 3
 

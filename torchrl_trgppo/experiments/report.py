@@ -181,7 +181,7 @@ def machines_line(runs: list[dict]) -> str:
     """Where the runs ran, from their own records: each machine with its run count."""
     counts: dict[str, int] = {}
     for r in runs:
-        name = r.get("machine") or "a machine the run did not record"
+        name = r.get("machine") or "machines the runs did not record"
         counts[name] = counts.get(name, 0) + 1
     return "; ".join(f"{name} ({n} runs)" for name, n in sorted(counts.items()))
 
