@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import os
+import signal
+import sys
 import tempfile
 from pathlib import Path
 
@@ -17,6 +19,7 @@ from torchrl_trgppo.experiments.metrics import truncate_csv
 __all__ = [
     "CHECKPOINT",
     "CHECKPOINT_VERSION",
+    "StopOnSignal",
     "check_checkpoint_matches",
     "check_run_dir",
     "load_checkpoint",
@@ -175,3 +178,43 @@ def restore_trainer(trainer, path: Path) -> None:
     collector.frames = trainer.frames * trainer.num_seeds
     for d in trainer.seed_dirs:
         truncate_csv(d / "metrics.csv", trainer.iteration)
+
+
+class StopOnSignal:
+    """SIGINT and SIGTERM ask the run to stop at its next safe point: the loop finishes the
+    iteration, checkpoints it and stops (``resume=true`` goes on from there); a second
+    signal stops at once (``KeyboardInterrupt``). A context manager: the previous
+    handlers come back on exit. Outside the main thread it installs nothing.
+    """
+
+    def __init__(self, run_dir: Path):
+        self.run_dir = run_dir
+        self.signum = None
+        self.previous: dict = {}
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    def handler(self, signum, frame):
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+        print(
+            f"\n{signal.Signals(signum).name}: stopping after this iteration with a "
+            f"checkpoint in {self.run_dir} (resume=true continues)",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def __enter__(self):
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self.previous[signum] = signal.signal(signum, self.handler)
+            except ValueError:  # not the main thread: leave the handlers alone
+                pass
+        return self
+
+    def __exit__(self, *exc):
+        for signum, handler in self.previous.items():
+            signal.signal(signum, handler)

@@ -17,8 +17,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import signal
-import sys
 import time
 from collections import deque
 from pathlib import Path
@@ -32,6 +30,7 @@ from torchrl_trgppo.bounds import bound_statistics, old_distribution
 from torchrl_trgppo.experiments.build import build
 from torchrl_trgppo.experiments.checkpoint import (
     CHECKPOINT,
+    StopOnSignal,
     check_run_dir,
     restore_trainer,
     save_checkpoint,
@@ -98,7 +97,6 @@ class Trainer:
         self._loss_keys = None
         self.iteration, self.frames, self.wall_time = 0, 0, 0.0  # frames per seed
         self.recent_returns = [deque(maxlen=100) for _ in range(n)]
-        self._stop_signal = None
         if cfg.resume:
             restore_trainer(self, self.run_dir / CHECKPOINT)
 
@@ -110,12 +108,11 @@ class Trainer:
         """
         end = self.total_frames if self.stop_at is None else min(self.stop_at, self.total_frames)
         batches = iter(self.collector)
-        bar = self._progress_bar(progress)
-        previous = self._install_signal_handlers()
         start, wall_at_start = time.perf_counter(), self.wall_time
+        log = MetricsLog(self.seed_dirs, self.seeds, self.iteration, self.logger)
         try:
-            with MetricsLog(self.seed_dirs, self.seeds, self.iteration, self.logger) as log:
-                while self.frames < end and self._stop_signal is None:
+            with StopOnSignal(self.run_dir) as stop, self._progress_bar(progress) as bar, log:
+                while self.frames < end and not stop.requested:
                     t0 = time.perf_counter()
                     lr = self._set_lr()
                     batch = self._seed_major(next(batches))  # collect
@@ -144,9 +141,6 @@ class Trainer:
                         self.save()  # checkpoint: this batch crossed a multiple of the interval
                 self.save()  # the last iteration, also after a signal (resume=true goes on)
         finally:
-            for signum, handler in previous.items():
-                signal.signal(signum, handler)
-            bar.close()
             self.collector.shutdown()
             if self.evaluator is not None:
                 self.evaluator.close()
@@ -282,30 +276,6 @@ class Trainer:
             total=self.total_frames, initial=self.frames, unit="frame", unit_scale=True,
             disable=not progress, dynamic_ncols=True,
         )  # fmt: skip
-
-    def _install_signal_handlers(self) -> dict:
-        """SIGINT/SIGTERM: finish the current iteration, checkpoint it, stop cleanly; a
-        second signal stops at once."""
-        self._stop_signal = None
-
-        def handler(signum, frame):
-            if self._stop_signal is not None:
-                raise KeyboardInterrupt
-            self._stop_signal = signum
-            print(
-                f"\n{signal.Signals(signum).name}: stopping after this iteration with a "
-                f"checkpoint in {self.run_dir} (resume=true continues)",
-                file=sys.stderr,
-                flush=True,
-            )
-
-        previous = {}
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            try:
-                previous[signum] = signal.signal(signum, handler)
-            except ValueError:  # not the main thread: leave the handlers alone
-                pass
-        return previous
 
     def finish(self) -> list[dict]:
         """Write each seed's ``summary.json`` and learning-curve PNG from its ``metrics.csv``."""
