@@ -1128,3 +1128,75 @@ def test_a_module_that_is_no_actor_is_named():
 
     with pytest.raises(TypeError, match=r"ProbabilisticActor\); got Linear\.$"):
         prob_module(nn.Linear(2, 2))
+
+
+def test_bounds_settings_are_checked_and_kept():
+    """BoundsSettings keeps each setting as given (resolved: truncate, float factor) and
+    refuses a bad anneal_factor or validate by name; the loss's and KLToClip's
+    attributes read and set them there, checked again."""
+    from torchrl_trgppo.bounds import BoundsSettings
+
+    s = BoundsSettings(delta=0.02, anneal_factor=1, validate=False, seed_dims=2)
+    assert (s.delta, s.truncate, s.validate, s.seed_dims) == (0.02, True, False, 2)
+    assert type(s.anneal_factor) is float and s.anneal_factor == 1.0
+    for bad in (0, 0.0, -0.5, 1.5, True, math.nan, "half"):
+        with pytest.raises(ValueError, match=r"^anneal_factor must lie in \(0, 1\], got "):
+            BoundsSettings(anneal_factor=bad)
+    with pytest.raises(ValueError, match=r"^validate must be True or False, got 'yes'\.$"):
+        BoundsSettings(validate="yes")
+    actor = gaussian_actor(IndependentNormal)
+    for module in (TRGClipPPOLoss(actor, critic(), seed_dims=1), KLToClip(actor, seed_dims=1)):
+        assert module.seed_dims == 1 and module.anneal_factor == 1.0
+        module.anneal_factor = 0.25
+        assert module.bounds_source.settings.anneal_factor == 0.25
+        with pytest.raises(ValueError, match=r"^anneal_factor must lie in"):
+            module.anneal_factor = 2.0
+
+
+def test_missing_inputs_are_named_with_the_caller():
+    actor = gaussian_actor(IndependentNormal)
+    td = batch(actor).exclude("action_log_prob")
+    message = (
+        r"^\"{} needs sample_log_prob at 'action_log_prob' to compute the clipping bounds; "
+        r"set it with {}\.set_keys\(sample_log_prob=\.\.\.\)\.\"$"
+    )
+    with pytest.raises(KeyError, match=message.format("KLToClip", "KLToClip")):
+        KLToClip(actor)(td)
+    with pytest.raises(KeyError, match=message.format("TRGClipPPOLoss", "TRGClipPPOLoss")):
+        TRGClipPPOLoss(actor, critic())(td)
+
+
+def test_stored_bounds_at_nested_keys_are_the_ones_used():
+    """Bounds the data holds at nested keys are read (not recomputed): constant stored
+    ranges [0.5, 2] show in the statistics."""
+    actor = gaussian_actor(IndependentNormal)
+    td = batch(actor)
+    td["trg", "low"] = torch.full((B,), math.log(0.5))
+    td["trg", "high"] = torch.full((B,), math.log(2.0))
+    loss = TRGClipPPOLoss(actor, critic(), log_statistics=True)
+    loss.set_keys(log_low=("trg", "low"), log_high=("trg", "high"))
+    out = loss(td)
+    torch.testing.assert_close(out["clip_upper_max"], torch.tensor(2.0))
+    torch.testing.assert_close(out["clip_lower_min"], torch.tensor(0.5))
+
+
+def test_kl_statistics_fall_back_to_the_per_sample_estimate():
+    """Without the old policy's parameters in the data (bounds stored, loc/scale gone),
+    kl_mean/kl_max are the unbiased per-sample estimate r - 1 - log r of the log-ratio."""
+    actor = gaussian_actor(IndependentNormal)
+    td = KLToClip(actor)(batch(actor))
+    perturb(actor, 0.05)
+    bare = td.exclude("loc", "scale")
+    out = TRGClipPPOLoss(actor, critic(), log_statistics=True)(bare)
+    with torch.no_grad():
+        new_log_prob = actor.get_dist(bare.clone(False)).log_prob(bare["action"])
+    log_ratio = new_log_prob - bare["action_log_prob"]
+    estimate = torch.expm1(log_ratio) - log_ratio
+    torch.testing.assert_close(out["kl_mean"], estimate.mean())
+    torch.testing.assert_close(out["kl_max"], estimate.max())
+    # and with neither the old parameters nor a log-ratio there is nothing to measure
+    loss = TRGClipPPOLoss(actor, critic())
+    bounds = loss.bounds_source(bare, loss.tensor_keys, loss.clip_epsilon)
+    message = r"^\"the KL statistics need the old policy's distribution parameters in the data"
+    with pytest.raises(KeyError, match=message):
+        bounds.kl(actor.get_dist(bare.clone(False)))

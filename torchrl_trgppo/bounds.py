@@ -719,7 +719,7 @@ class BoundsSource:
             if key not in present:
                 raise KeyError(
                     f"{caller} needs {name} at {key!r} to compute the clipping "
-                    f"bounds; set it with {caller.split('(')[0]}.set_keys({name}=...)."
+                    f"bounds; set it with {caller}.set_keys({name}=...)."
                 )
         action, log_prob = tensordict.get(keys.action), tensordict.get(keys.sample_log_prob)
         # eager only: compiled, reading the distribution's parameters traces to a faster
