@@ -671,6 +671,25 @@ class BoundsSource:
         actor: the policy (a tensordict.nn probabilistic module or sequence); only its
             distribution class and keys are read.
         settings: the :class:`BoundsSettings`.
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from tensordict.nn import NormalParamExtractor, TensorDictModule
+        >>> from torchrl.modules import ProbabilisticActor, TanhNormal
+        >>> from torchrl_trgppo import KLToClip
+        >>> net = TensorDictModule(
+        ...     torch.nn.Sequential(torch.nn.Linear(3, 4), NormalParamExtractor()),
+        ...     ["observation"], ["loc", "scale"])
+        >>> actor = ProbabilisticActor(net, ["loc", "scale"], distribution_class=TanhNormal,
+        ...                            return_log_prob=True)
+        >>> with torch.no_grad():
+        ...     td = actor(TensorDict(observation=torch.randn(8, 3), batch_size=[8]))
+        >>> source = BoundsSource(actor, BoundsSettings(delta=0.05))
+        >>> keys = KLToClip(actor).tensor_keys  # action, sample_log_prob, log_low, log_high
+        >>> bounds = source(td, keys, clip_epsilon=0.2)
+        >>> bounds.log_high.shape, bool((bounds.log_high.exp() >= 1.2 - 1e-6).all())
+        (torch.Size([8]), True)
     """
 
     statistic_names = STATISTICS  # what Bounds.statistics gives
