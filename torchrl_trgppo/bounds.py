@@ -731,7 +731,7 @@ class BoundsSource:
         eps = host_epsilon(clip_epsilon)
         present = tensordict.keys(True)
         if stored and (keys.log_low in present or keys.log_high in present):
-            log_low, log_high = self._read(tensordict, keys, eps)
+            log_low, log_high = self._read(tensordict, keys, eps, present)
             return Bounds(log_low, log_high, eps, s.seed_dims, self, tensordict)
         for name in ("action", "sample_log_prob"):
             key = getattr(keys, name)
@@ -766,9 +766,8 @@ class BoundsSource:
         )  # fmt: skip
         return Bounds(log_low, log_high, eps, s.seed_dims, self, tensordict, old_dist=dist)
 
-    def _read(self, tensordict, keys, eps):
+    def _read(self, tensordict, keys, eps, present):
         low_key, high_key = keys.log_low, keys.log_high
-        present = tensordict.keys(True)
         if low_key not in present or high_key not in present:
             raise KeyError(
                 f"the tensordict holds only one of the TRGPPO bounds {low_key!r} and "
