@@ -113,3 +113,64 @@ def gaussian_bounds_family(z: np.ndarray, delta: float) -> tuple[float, float]:
         lambda t: kl(t) - delta, left, 0.0, xtol=1e-300, rtol=1e-15, maxiter=5000
     )
     return log_r(t_low), log_r(t_up)
+
+
+def _log_softmax(x: np.ndarray) -> np.ndarray:
+    m = x.max()
+    return x - m - math.log(np.exp(x - m).sum())
+
+
+def composite_bounds_slsqp(
+    z: np.ndarray, probs: list, taken: list, delta: float, restarts: int = 4, seed: int = 0
+):
+    """(log l, log u) of a composite policy by SLSQP over every head's own parameters.
+
+    Gaussian coordinates ``z`` (old N(0, 1) each, new (mu, log sigma)) and categorical
+    heads (old probabilities ``probs[h]``, new logits, the action ``taken[h]``); the
+    joint log ratio maximised/minimised subject to the summed KL <= delta. No family,
+    no multiplier: the problem as the issue states it."""
+    rng = np.random.default_rng(seed)
+    d = z.shape[0]
+    sizes = [len(p) for p in probs]
+    old_logits = [np.log(np.asarray(p, dtype=np.float64)) for p in probs]
+
+    def split(x):
+        out, k = [], 2 * d
+        for size in sizes:
+            out.append(x[k : k + size])
+            k += size
+        return x[:d], x[d : 2 * d], out
+
+    def kl(x):
+        mu, log_sigma, logits = split(x)
+        total = gaussian_kl(mu, log_sigma) if d else 0.0
+        for old, new in zip(old_logits, logits):
+            p = np.exp(old)
+            total += float(np.sum(p * (old - _log_softmax(new))))
+        return total
+
+    def log_r(x):
+        mu, log_sigma, logits = split(x)
+        total = gaussian_log_ratio(z, mu, log_sigma) if d else 0.0
+        for old, new, j in zip(old_logits, logits, taken):
+            total += float(_log_softmax(new)[j] - old[j])
+        return total
+
+    x_old = np.concatenate([np.zeros(2 * d), *old_logits])
+    out = []
+    for sign in (-1.0, 1.0):
+        best = None
+        for k in range(restarts):
+            x0 = x_old if k == 0 else x_old + rng.normal(0, 0.05, x_old.shape)
+            res = optimize.minimize(
+                lambda x, sign=sign: -sign * log_r(x),
+                x0,
+                method="SLSQP",
+                constraints=[{"type": "ineq", "fun": lambda x: delta - kl(x)}],
+                options={"ftol": 1e-14, "maxiter": 2000},
+            )
+            val = log_r(res.x)
+            if kl(res.x) <= delta * (1 + 1e-6) and (best is None or sign * val > sign * best):
+                best = val
+        out.append(best)
+    return out[0], out[1]

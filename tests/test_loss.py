@@ -247,7 +247,7 @@ def trg_old(loss, td):
 def own_bounds(loss, td):
     """The bounds the loss computes itself for ``td`` (its bounds layer's one call)."""
     bounds = loss.bounds_source(
-        td, loss.tensor_keys, loss.clip_epsilon, advantage=td.get("advantage", None)
+        td, loss.tensor_keys, loss.truncation_epsilon, advantage=td.get("advantage", None)
     )
     return bounds.log_low, bounds.log_high
 
@@ -403,32 +403,6 @@ def test_unsupported_distribution_is_named():
         actor(td)
     with pytest.raises(NotImplementedError, match="Beta"):
         KLToClip(actor, delta=0.05)(td)
-
-
-def test_composite_distributions_are_refused_by_name():
-    from tensordict.nn import (
-        CompositeDistribution,
-        ProbabilisticTensorDictModule,
-        ProbabilisticTensorDictSequential,
-    )
-
-    net = TensorDictModule(nn.Linear(OBS, 2), ["observation"], [("params", "a", "loc")])
-    prob = ProbabilisticTensorDictModule(
-        in_keys=["params"],
-        out_keys=[("a",), ("b",)],
-        distribution_class=CompositeDistribution,
-        distribution_kwargs={
-            "distribution_map": {
-                "a": torch.distributions.Normal,
-                "b": torch.distributions.Categorical,
-            }
-        },
-    )
-    actor = ProbabilisticTensorDictSequential(net, prob)
-    with pytest.raises(NotImplementedError, match="composite"):
-        KLToClip(actor, delta=0.1)
-    with pytest.raises(NotImplementedError, match="composite"):
-        TRGClipPPOLoss(actor, critic(), delta=0.1)
 
 
 def test_reference_method_does_not_truncate():
@@ -935,15 +909,19 @@ def test_resolve_delta_gives_each_policy_its_rule():
         ({"delta": [0.1]}, r"^delta must be a positive number or 'auto', got \[0\.1\]\.$"),
         ({"delta": torch.tensor([1, 2])}, r"^delta must be positive and finite everywhere"),
         ({"delta": torch.tensor([0.1, 0.0])}, r"^delta must be positive and finite everywhere"),
-        ({"clip_epsilon": (0.1, 0.2)},
-         r"^clip_epsilon must be a single float for TRGPPO, not a tuple\.$"),
+        ({"clip_epsilon": (0.1, 0.2, 0.3)}, r"^clip_epsilon tuple must have length 2"),
+        ({"clip_epsilon": (-0.1, 0.2)}, r"^clip_epsilon low must be non-negative"),
+        ({"clip_epsilon": (1.0, 0.2)}, r"^clip_epsilon low must be < 1"),
+        ({"clip_epsilon": (0.1, math.inf)}, r"^clip_epsilon high must be finite"),
         ({"clip_epsilon": torch.tensor([0.1, 0.2])},
          r"^clip_epsilon must be a number or a one-element floating-point tensor, got "
          r"shape \(2,\) and dtype torch\.float32\.$"),
-        ({"clip_epsilon": -0.1}, r"^clip_epsilon must lie in \[0, 1\), got -0\.1\.$"),
-        ({"clip_epsilon": 1.0}, r"^clip_epsilon must lie in \[0, 1\), got 1\.0\.$"),
+        ({"clip_epsilon": -0.1}, r"^clip_epsilon must be non-negative, got -0\.1\.$"),
+        ({"clip_epsilon": 1.0},
+         r"^clip_epsilon must be < 1 \(to keep 1 - eps > 0\), got 1\.0: it must lie in "
+         r"\[0, 1\)\.$"),
         ({"clip_epsilon": torch.tensor(1.0)},
-         r"^clip_epsilon must lie in \[0, 1\), got tensor\(1\.\)\.$"),
+         r"^clip_epsilon must be < 1 \(to keep 1 - eps > 0\), got tensor\(1\.\)"),
         ({"method": "approx"}, r"^method must be one of"),
         ({"delta_side": "both"}, r"^delta_side must be one of"),
     ],
@@ -963,6 +941,9 @@ def test_trgppo_settings_are_checked_by_name(kwargs, message):
         {"clip_epsilon": torch.tensor(0.999)},
         {"clip_epsilon": 1e-6},
         {"clip_epsilon": 0.0},  # one rule with the math's: a schedule may reach 0
+        {"clip_epsilon": (0.2, 0.28)},  # ClipPPOLoss's asymmetric range
+        {"clip_epsilon": (0.0, 1.5)},  # its high side may pass 1
+        {"clip_epsilon": (torch.tensor(0.1), torch.tensor(0.3))},
     ):
         check_trgppo_settings(**{**settings, **good})
 
@@ -1200,3 +1181,90 @@ def test_kl_statistics_fall_back_to_the_per_sample_estimate():
     message = r"^\"the KL statistics need the old policy's distribution parameters in the data"
     with pytest.raises(KeyError, match=message):
         bounds.kl(actor.get_dist(bare.clone(False)))
+
+
+# --------------------------------------------------------------------------------------
+# Asymmetric clip_epsilon = (low, high), as ClipPPOLoss takes it
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", ["gaussian", "categorical"])
+def test_asymmetric_clip_epsilon_truncates_to_its_own_sides(kind):
+    """clip_epsilon=(low, high) truncates to [1 - low, 1 + high] (every range contains
+    it, the narrowest ones meet it), keeps ClipPPOLoss's clip_epsilon_low/high buffers,
+    and (low, low) is the symmetric loss exactly."""
+    actor = gaussian_actor() if kind == "gaussian" else categorical_actor()
+    td = batch(actor)
+    loss = TRGClipPPOLoss(actor, critic(), delta=1e-4, clip_epsilon=(0.1, 0.3))
+    buffers = dict(loss.named_buffers())
+    assert "clip_epsilon" not in buffers
+    assert buffers["clip_epsilon_low"] == 0.1 and buffers["clip_epsilon_high"] == 0.3
+    low, high = own_bounds(loss, td)
+    assert bool((low.exp() <= 0.9 + 1e-6).all() and (high.exp() >= 1.3 - 1e-6).all())
+    assert low.exp().max().item() == pytest.approx(0.9, abs=1e-6)
+    assert high.exp().min().item() == pytest.approx(1.3, abs=1e-6)
+    symmetric = TRGClipPPOLoss(actor, critic(), delta=1e-4, clip_epsilon=0.2)
+    equal = TRGClipPPOLoss(actor, critic(), delta=1e-4, clip_epsilon=(0.2, 0.2))
+    for a, b in zip(own_bounds(symmetric, td), own_bounds(equal, td)):
+        assert torch.equal(a, b)
+    torch.testing.assert_close(symmetric(td)["loss_objective"], equal(td)["loss_objective"])
+    with pytest.raises(ValueError, match="clip_value=True"):
+        TRGClipPPOLoss(actor, critic(), clip_epsilon=(0.2, 0.28), clip_value=True)
+
+
+def test_asymmetric_clip_epsilon_is_schedulable_in_place():
+    """Setting clip_epsilon_high on the loss moves the truncation at once (the buffer
+    is read per batch); the wrong flavour is refused as ClipPPOLoss refuses it; a
+    KLToClip given the loss's two buffers follows the same schedule."""
+    actor = gaussian_actor()
+    td = batch(actor)
+    loss = TRGClipPPOLoss(actor, critic(), delta=1e-4, clip_epsilon=(0.2, 0.2))
+    kl_to_clip = KLToClip(
+        actor, delta=1e-4, clip_epsilon=(loss.clip_epsilon_low, loss.clip_epsilon_high)
+    )
+    loss.clip_epsilon_high = 0.5
+    assert isinstance(loss.clip_epsilon_high, torch.Tensor)
+    low, high = own_bounds(loss, td)
+    assert high.exp().min().item() == pytest.approx(1.5, abs=1e-6)
+    assert low.exp().max().item() == pytest.approx(0.8, abs=1e-6)
+    written = kl_to_clip(td.clone())
+    torch.testing.assert_close(written["clip_log_high"], high)
+    with pytest.raises(AttributeError, match="asymmetric"):
+        loss.clip_epsilon = 0.1
+
+
+@pytest.mark.parametrize("side", ["upper", "lower"])
+def test_asymmetric_auto_delta_matches_each_side(side):
+    """delta="auto" (Gaussian) matches 1 + high on the upper side and 1 - low on the
+    lower: at the mode the untruncated range meets that side exactly. The categorical
+    rule uses g(p+, 1 + high) and g(p-, 1 - low)."""
+    from torchrl_trgppo.kl2clip import (
+        discrete_delta_from_epsilon,
+        gaussian_delta_from_epsilon,
+    )
+
+    eps = (0.15, 0.3)
+    delta = gaussian_delta_from_epsilon(eps, ACT, side)
+    z = torch.zeros(1, ACT, dtype=torch.float64)
+    low, high = gaussian_log_bounds(z, delta)
+    if side == "upper":
+        assert high.exp().item() == pytest.approx(1.3, rel=1e-9)
+    else:
+        assert low.exp().item() == pytest.approx(0.85, rel=1e-9)
+    actor = gaussian_actor(IndependentNormal)
+    td = batch(actor)
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        td_mode = actor(td.clone())  # the action at the mode: z = 0
+    out = KLToClip(actor, clip_epsilon=eps, delta_side=side, truncate=False)(td_mode)
+    want = math.log1p(0.3) if side == "upper" else math.log1p(-0.15)
+    got = out["clip_log_high" if side == "upper" else "clip_log_low"]
+    torch.testing.assert_close(got, torch.full_like(got, want), rtol=1e-5, atol=1e-6)
+    log_prob = torch.tensor([0.5, 0.2, 0.7], dtype=torch.float64).log()
+    adv = torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)
+    from torchrl_trgppo import bernoulli_kl
+
+    want = max(
+        bernoulli_kl(log_prob[0], log_prob[0] + math.log1p(0.3)).item(),
+        bernoulli_kl(log_prob[2], log_prob[2] + math.log1p(-0.15)).item(),
+    )
+    assert discrete_delta_from_epsilon(log_prob, adv, eps).item() == pytest.approx(want, rel=1e-12)

@@ -20,6 +20,7 @@ old distribution from stored parameters, resolving ``delta="auto"``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import InitVar, dataclass, field
@@ -39,11 +40,15 @@ from torchrl_trgppo.kl2clip import (
     DELTA_SIDES,
     GAUSSIAN_METHODS,
     check_clip_epsilon,
+    composite_delta_from_epsilon,
+    composite_log_bounds,
     discrete_delta_from_epsilon,
     discrete_log_bounds,
     gaussian_delta_from_epsilon,
     gaussian_log_bounds,
     gaussian_log_ratios,
+    host_sides,
+    is_tensor_epsilon,
     log_epsilon_sides,
     truncate_log_bounds,
     truncation_limits,
@@ -60,6 +65,8 @@ __all__ = [
     "bound_statistics",
     "check_seed_dims",
     "check_trgppo_settings",
+    "composite_heads",
+    "composite_trgppo_log_bounds",
     "default_truncate",
     "diag_gaussian_kl",
     "gaussian_auto_delta",
@@ -70,7 +77,6 @@ __all__ = [
     "old_distribution",
     "policy_kl",
     "prob_module",
-    "reject_composite",
     "resolve_delta",
     "squash_limits",
     "stored_gaussian",
@@ -177,20 +183,6 @@ def prob_module(actor) -> ProbabilisticTensorDictModule:
     )
 
 
-_COMPOSITE_MSG = (
-    "TRGPPO clipping bounds for composite (multi-head) action distributions are not "
-    "implemented: each head would need its own trust region. Use ClipPPOLoss or a "
-    "single-head policy."
-)
-
-
-def reject_composite(actor) -> None:
-    """Raise ``NotImplementedError`` for an actor with a composite (multi-head) distribution."""
-    cls = getattr(prob_module(actor), "distribution_class", None)
-    if isinstance(cls, type) and issubclass(cls, CompositeDistribution):
-        raise NotImplementedError(_COMPOSITE_MSG)
-
-
 @dataclass(frozen=True)
 class StoredGaussian:
     """Where a Gaussian actor keeps its distribution parameters in the data.
@@ -254,7 +246,6 @@ def old_distribution(actor, tensordict: TensorDictBase) -> D.Distribution:
 
     Raises:
         KeyError: a distribution parameter the module reads is not in ``tensordict``.
-        NotImplementedError: composite (multi-head) distributions.
     """
     module = prob_module(actor)
     missing = [key for key in module.in_keys if key not in tensordict.keys(True)]
@@ -265,10 +256,7 @@ def old_distribution(actor, tensordict: TensorDictBase) -> D.Distribution:
             f"collected data (the collector does by default) or run KLToClip before they "
             f"are dropped."
         )
-    dist = module.get_dist(tensordict)
-    if isinstance(dist, CompositeDistribution):
-        raise NotImplementedError(_COMPOSITE_MSG)
-    return dist
+    return module.get_dist(tensordict)
 
 
 def resolve_delta(
@@ -360,7 +348,9 @@ def anneal_log_bounds(
 
 def host_epsilon(clip_epsilon):
     """``clip_epsilon`` as a number where reading it costs no synchronisation (a CPU
-    tensor, eager), else as given."""
+    tensor, eager), else as given; a pair ``(low, high)`` side by side."""
+    if isinstance(clip_epsilon, (tuple, list)):
+        return tuple(host_epsilon(e) for e in clip_epsilon)
     if (
         isinstance(clip_epsilon, torch.Tensor)
         and clip_epsilon.device.type == "cpu"
@@ -558,7 +548,8 @@ def _gaussian_bounds(
     if isinstance(delta, str):
         d = z.shape[-1]
         delta = gaussian_auto_delta(clip_epsilon, d, method, delta_side)
-        delta_max = gaussian_auto_delta_max(d, method, delta_side)
+        if not isinstance(clip_epsilon, (tuple, list)):  # a pair's high side may pass 1
+            delta_max = gaussian_auto_delta_max(d, method, delta_side)
     return gaussian_sample_log_bounds(
         z, log_prob, delta, clip_epsilon, method, validate,
         truncate=truncate, anneal_factor=anneal_factor, delta_max=delta_max,
@@ -597,16 +588,17 @@ def gaussian_sample_log_bounds(
     if (
         truncate
         and anneal_factor == 1.0
-        and not isinstance(clip_epsilon, torch.Tensor)
+        and not is_tensor_epsilon(clip_epsilon)
         and not torch.compiler.is_compiling()
     ):
         # the common case in three ops: cast, one clamp to PPO's sides (which also
         # keeps each side on its side of 0), split
         log_ratio = gaussian_log_ratios(z, delta, method, validate and tensor_delta, delta_max)
         _check_bounds_shape(log_ratio.shape[1:], log_prob.shape)
-        lo, hi = truncation_limits(float(clip_epsilon), log_prob.dtype, str(log_prob.device))
-        sides = (2, *([1] * log_prob.ndim))  # the stacked side dimension first
-        log_ratio = log_ratio.to(log_prob.dtype).clamp(lo.view(sides), hi.view(sides))
+        sides = host_sides(clip_epsilon)
+        lo, hi = truncation_limits(sides, log_prob.dtype, str(log_prob.device))
+        view = (2, *([1] * log_prob.ndim))  # the stacked side dimension first
+        log_ratio = log_ratio.to(log_prob.dtype).clamp(lo.view(view), hi.view(view))
         log_low, log_high = log_ratio.unbind(0)
         return log_low, log_high
     log_low, log_high = gaussian_log_bounds(
@@ -640,6 +632,165 @@ def _check_finite_batch(z: torch.Tensor, log_prob: torch.Tensor) -> None:
             if bad_z
             else "log_prob (the stored sample log-probability) holds NaN or inf."
         )
+
+
+# --------------------------------------------------------------------------------------
+# Composite (multi-head) policies
+# --------------------------------------------------------------------------------------
+
+
+def _event_batch_shape(dist: D.Distribution) -> torch.Size:
+    # a torch Normal of shape B + [d] is one diagonal Gaussian of d coordinates, as the
+    # single-head path reads it
+    if isinstance(dist, D.Normal):
+        return dist.batch_shape[:-1]
+    return dist.batch_shape
+
+
+def composite_batch_shape(dist: CompositeDistribution, advantage=None) -> torch.Size:
+    """The shape of one bound per state-action of a composite policy: the advantage's
+    (without its trailing 1) where given, as ``ClipPPOLoss`` shapes the ratio it clips;
+    else the heads' common leading shape (a multi-agent head ``[*B, n_agents]`` among
+    ``[*B]`` ones gives ``B``)."""
+    if isinstance(advantage, torch.Tensor):
+        return advantage.shape[:-1]
+    shapes = [_event_batch_shape(head) for head in dist.dists.values()]
+    common = []
+    for sizes in zip(*shapes):
+        if any(size != sizes[0] for size in sizes):
+            break
+        common.append(sizes[0])
+    return torch.Size(common)
+
+
+def composite_heads(
+    dist: CompositeDistribution, tensordict: TensorDictBase, batch_shape: torch.Size
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The parts of a composite policy's samples that its TRGPPO bounds read.
+
+    Every Gaussian head (``Normal``, ``IndependentNormal``, ``TanhNormal``) gives its
+    whitened pre-squash actions (:func:`whiten_action`), every categorical head
+    (``Categorical``, ``OneHotCategorical``, ``MaskedCategorical``) the old
+    log-probability of its taken action, each flattened beyond ``batch_shape`` (the
+    extra dimensions, e.g. agents, are further independent coordinates of the joint
+    policy).
+
+    Returns:
+        ``(z, log_prob)``: ``[*batch_shape, D]`` and ``[*batch_shape, M]``, the Gaussian
+        coordinates and the categorical heads, either possibly empty.
+
+    Raises:
+        KeyError: a head's action is not in ``tensordict``.
+        NotImplementedError: a head of another class.
+    """
+    zs, log_probs = [], []
+    present = tensordict.keys(True)
+    for name, head in dist.dists.items():
+        if name not in present:
+            raise KeyError(
+                f"TRGPPO needs the action of the composite policy's head {name!r} in the "
+                f"tensordict (its key in the distribution's name_map)."
+            )
+        action = tensordict.get(name)
+        if is_discrete(head):
+            log_probs.append(head.log_prob(action).reshape(*batch_shape, -1))
+            continue
+        try:
+            z = whiten_action(head, action)
+        except NotImplementedError:
+            raise NotImplementedError(
+                f"TRGPPO bounds are implemented for composite policies whose heads are "
+                f"Normal, IndependentNormal, TanhNormal, Categorical, OneHotCategorical "
+                f"or MaskedCategorical; head {name!r} is a {type(head).__name__}. Use "
+                f"ClipPPOLoss for this policy, or give that head one of those classes."
+            ) from None
+        zs.append(z.reshape(*batch_shape, -1))
+    like = (zs or log_probs)[0]
+    dtype = functools.reduce(torch.promote_types, [t.dtype for t in zs + log_probs])
+    empty = like.new_zeros((*batch_shape, 0), dtype=dtype)
+    z = torch.cat(zs, -1).to(dtype) if zs else empty
+    log_prob = torch.cat(log_probs, -1).to(dtype) if log_probs else empty
+    return z, log_prob
+
+
+def composite_trgppo_log_bounds(
+    dist: CompositeDistribution,
+    tensordict: TensorDictBase,
+    delta,
+    clip_epsilon,
+    method: str = "exact",
+    advantage: torch.Tensor | None = None,
+    validate: bool = True,
+    *,
+    delta_side: str = "upper",
+    truncate: bool = True,
+    anneal_factor: float = 1.0,
+    seed_dims: int = 0,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`trgppo_log_bounds` of a composite (multi-head) policy: the joint range.
+
+    The heads are independent given the state: the ratio ``ClipPPOLoss`` clips is the
+    product of the heads' and the per-state KL the sum of theirs, so the range is
+    :func:`~torchrl_trgppo.kl2clip.composite_log_bounds`' (one Lagrange multiplier for
+    every head). Gaussian heads alone form one diagonal Gaussian of all their
+    coordinates (every ``method`` then applies, and ``delta="auto"`` is the Gaussian
+    rule for that dimension); one categorical head alone is that head's bound. Mixed
+    heads need ``method="exact"``; their ``delta="auto"`` is
+    :func:`~torchrl_trgppo.kl2clip.composite_delta_from_epsilon`, per run with
+    ``seed_dims``.
+
+    Returns:
+        ``(log_low, log_high)`` of :func:`composite_batch_shape`.
+    """
+    batch_shape = composite_batch_shape(dist, advantage)
+    z, log_prob = composite_heads(dist, tensordict, batch_shape)
+    d, m = z.shape[-1], log_prob.shape[-1]
+    if m == 0:  # one diagonal Gaussian of every head's coordinates
+        shape_of = z.new_zeros(batch_shape)  # the shape and dtype the bounds take
+        return _gaussian_bounds(
+            z, shape_of, delta, clip_epsilon, method, delta_side, validate, truncate,
+            anneal_factor,
+        )  # fmt: skip
+    auto = isinstance(delta, str)
+    if auto and advantage is None:
+        raise KeyError(
+            "delta='auto' for a composite policy with categorical heads uses the "
+            "per-batch rule, which needs the advantage: run the value estimator (GAE) "
+            "first, or set a numeric delta."
+        )
+    if d == 0 and m == 1:  # one categorical head: that head's bound
+        if auto:
+            delta = _per_run(discrete_delta_from_epsilon, log_prob, advantage, clip_epsilon,
+                             seed_dims)  # fmt: skip
+        log_low, log_high = discrete_log_bounds(log_prob[..., 0], delta, validate=validate)
+        return _finish(log_low, log_high, clip_epsilon, truncate, anneal_factor)
+    if method != "exact":
+        raise ValueError(
+            f"method={method!r} has no joint bounds for a composite policy with "
+            f"categorical heads; use method='exact'."
+        )
+    if auto:
+        rule = functools.partial(composite_delta_from_epsilon, gaussian_dims=d)
+        delta = _per_run(rule, log_prob, advantage, clip_epsilon, seed_dims, heads=True)
+    log_low, log_high = composite_log_bounds(z, log_prob, delta, validate=validate)
+    return _finish(log_low, log_high, clip_epsilon, truncate, anneal_factor)
+
+
+def _per_run(rule, log_prob, advantage, clip_epsilon, seed_dims, heads=False):
+    # a per-batch epsilon rule over each run's own samples (the leading seed_dims);
+    # log_prob [*B, M] with heads, [*B, 1] (one head) without
+    if not heads:
+        log_prob = log_prob[..., 0]
+    if not seed_dims:
+        return rule(log_prob, advantage, clip_epsilon)
+    batch = log_prob.shape[: log_prob.ndim - heads]
+    runs = batch[:seed_dims]
+    tail = log_prob.shape[len(batch) :]
+    per_run = rule(
+        log_prob.reshape(*runs, -1, *tail), advantage.reshape(*runs, -1), clip_epsilon,
+        dim=-1,
+    )  # fmt: skip
+    return per_run.reshape(*runs, *([1] * (len(batch) - seed_dims)))
 
 
 # --------------------------------------------------------------------------------------
@@ -696,7 +847,6 @@ class BoundsSource:
 
     def __init__(self, actor, settings: BoundsSettings):
         self.prob_module = prob_module(actor)
-        reject_composite(self.prob_module)
         self.settings = settings
         # where the old Gaussian's loc/scale sit in the data (None: rebuild the
         # distribution), read once: per minibatch it is Python cost
@@ -731,8 +881,13 @@ class BoundsSource:
         eps = host_epsilon(clip_epsilon)
         present = tensordict.keys(True)
         if stored and (keys.log_low in present or keys.log_high in present):
-            log_low, log_high = self._read(tensordict, keys, eps, present)
+            log_low, log_high = self._read(tensordict, keys, eps, present, advantage)
             return Bounds(log_low, log_high, eps, s.seed_dims, self, tensordict)
+        dist = None
+        if self.gaussian is None:
+            dist = old_distribution(self.prob_module, tensordict)
+            if isinstance(dist, CompositeDistribution):
+                return self._composite(dist, tensordict, eps, advantage)
         for name in ("action", "sample_log_prob"):
             key = getattr(keys, name)
             if key not in present:
@@ -756,7 +911,8 @@ class BoundsSource:
                 s.truncate, s.anneal_factor,
             )  # fmt: skip
             return Bounds(log_low, log_high, eps, s.seed_dims, self, tensordict, old_params=params)
-        dist = old_distribution(self.prob_module, tensordict)
+        if dist is None:
+            dist = old_distribution(self.prob_module, tensordict)
         if s.auto and is_discrete(dist) and callable(advantage):
             advantage = advantage()
         log_low, log_high = trgppo_log_bounds(
@@ -766,7 +922,19 @@ class BoundsSource:
         )  # fmt: skip
         return Bounds(log_low, log_high, eps, s.seed_dims, self, tensordict, old_dist=dist)
 
-    def _read(self, tensordict, keys, eps, present):
+    def _composite(self, dist, tensordict, eps, advantage) -> Bounds:
+        # the bounds' shape is the advantage's: compute it where it is not in the data
+        s = self.settings
+        if callable(advantage):
+            advantage = advantage()
+        log_low, log_high = composite_trgppo_log_bounds(
+            dist, tensordict, s.delta, eps, s.method, advantage, s.validate,
+            delta_side=s.delta_side, truncate=s.truncate, anneal_factor=s.anneal_factor,
+            seed_dims=s.seed_dims,
+        )  # fmt: skip
+        return Bounds(log_low, log_high, eps, s.seed_dims, self, tensordict, old_dist=dist)
+
+    def _read(self, tensordict, keys, eps, present, advantage=None):
         low_key, high_key = keys.log_low, keys.log_high
         if low_key not in present or high_key not in present:
             raise KeyError(
@@ -775,7 +943,7 @@ class BoundsSource:
                 f"compute them)."
             )
         log_low, log_high = tensordict.get(low_key), tensordict.get(high_key)
-        batch_shape = tensordict.get(keys.sample_log_prob).shape
+        batch_shape = self._batch_shape(tensordict, keys, present, advantage)
         if log_low.shape != batch_shape or log_high.shape != batch_shape:
             raise ValueError(
                 f"the TRGPPO bounds at {low_key!r}/{high_key!r} have shapes "
@@ -792,6 +960,21 @@ class BoundsSource:
             return log_low, log_high
         # idempotent for bounds KLToClip truncated with the same epsilon
         return truncate_log_bounds(log_low, log_high, eps)
+
+    def _batch_shape(self, tensordict, keys, present, advantage) -> torch.Size:
+        # one bound per log-prob; a composite policy's per-head log-probs (a list of
+        # keys) give the shape the advantage has, or the heads' common one
+        key = keys.sample_log_prob
+        if not isinstance(key, list) and key in present:
+            log_prob = tensordict.get(key)
+            if isinstance(log_prob, torch.Tensor):
+                return log_prob.shape
+        if isinstance(advantage, torch.Tensor):
+            return advantage.shape[:-1]
+        dist = old_distribution(self.prob_module, tensordict)
+        if isinstance(dist, CompositeDistribution):
+            return composite_batch_shape(dist)
+        return _event_batch_shape(dist)
 
 
 @dataclass
@@ -831,7 +1014,7 @@ class Bounds:
         if params is not None:
             return diag_gaussian_kl(*params, new_dist)
         if dist is not None:
-            return policy_kl(dist, new_dist)
+            return policy_kl(dist, new_dist, self.log_low.shape)
         if log_weight is None:
             raise KeyError(
                 "the KL statistics need the old policy's distribution parameters in the "
@@ -853,15 +1036,28 @@ class Bounds:
 # --------------------------------------------------------------------------------------
 
 
-def policy_kl(old: D.Distribution, new: D.Distribution) -> torch.Tensor:
+def policy_kl(
+    old: D.Distribution, new: D.Distribution, batch_shape: torch.Size | None = None
+) -> torch.Tensor:
     """Per-state KL, the paper's :math:`D^s_{KL}(\\pi_{old}, \\pi)` (Section 4.1).
 
     Exact for categorical policies and for diagonal Gaussians, tanh-squashed or not (the
-    squash is a bijection and leaves the divergence unchanged).
+    squash is a bijection and leaves the divergence unchanged), and for composite
+    policies of those heads: the sum of the heads' divergences (independent given the
+    state), each summed beyond ``batch_shape`` (default: the heads' common shape,
+    :func:`composite_batch_shape`).
 
     Returns:
-        A tensor of the policies' batch shape.
+        A tensor of the policies' batch shape (``batch_shape`` for a composite).
     """
+    if isinstance(old, CompositeDistribution):
+        if batch_shape is None:
+            batch_shape = composite_batch_shape(old)
+        total = 0
+        for name, head in old.dists.items():
+            kl = policy_kl(head, new.dists[name])
+            total = total + kl.reshape(*batch_shape, -1).sum(-1)
+        return total
     if is_discrete(old):
         return D.kl_divergence(old, new)
     loc0, scale0, _ = gaussian_parts(old)

@@ -42,9 +42,13 @@ import functools
 import math
 
 import torch
+from torch import nn
 
 __all__ = [
     "bernoulli_kl",
+    "composite_delta_from_epsilon",
+    "composite_family_kl",
+    "composite_log_bounds",
     "discrete_delta_from_epsilon",
     "discrete_log_bounds",
     "gaussian_delta_from_epsilon",
@@ -322,7 +326,8 @@ def discrete_delta_from_epsilon(
         advantage: :math:`\\hat A_t`, same number of elements as ``log_prob``.
         clip_epsilon: PPO's :math:`\\epsilon` in [0, 1), a float or a 0-d tensor (e.g.
             ``ClipPPOLoss``'s annealed ``clip_epsilon`` buffer; its value is not checked,
-            which would synchronise). ``eps = 0`` gives delta 0.
+            which would synchronise). ``eps = 0`` gives delta 0. A pair ``(low, high)``
+            (``ClipPPOLoss``'s asymmetric range): ``g(p+, 1+high)`` and ``g(p-, 1-low)``.
         dim: reduce over this dimension only (one batch per remaining index, e.g. one
             per independent run), keeping it with size 1. Default: the whole tensor.
 
@@ -353,7 +358,7 @@ def discrete_delta_from_epsilon(
         adv = advantage.reshape(log_prob.shape).to(device=lp.device)
         reduce = {"dim": dim, "keepdim": True}
     # a number's sides exact, a tensor's in the computation's dtype
-    sides_dtype = dtype if isinstance(clip_epsilon, torch.Tensor) else None
+    sides_dtype = dtype if is_tensor_epsilon(clip_epsilon) else None
     log_down, log_up = log_epsilon_sides(clip_epsilon, sides_dtype)
     ninf = torch.full_like(lp, -math.inf)
     usable_up = (adv > 0) & (lp + log_up < 0)
@@ -842,7 +847,8 @@ def gaussian_delta_from_epsilon(
     Args:
         clip_epsilon: PPO's :math:`\\epsilon` in [0, 1); a 0-d tensor gives a tensor
             (its value unchecked, so that a scheduled ``clip_epsilon`` buffer costs no
-            host synchronisation). ``eps = 0`` gives 0.
+            host synchronisation). ``eps = 0`` gives 0. A pair ``(low, high)``: the
+            upper side matches ``1 + high``, the lower ``1 - low``.
         action_dim: the action dimension ``d >= 1``.
         side: ``"upper"`` (default) or ``"lower"``.
         rule: ``"consistent"`` (default) or ``"reference"``.
@@ -860,17 +866,409 @@ def gaussian_delta_from_epsilon(
     if rule not in DELTA_RULES:
         raise ValueError(f"rule must be one of {DELTA_RULES}, got {rule!r}.")
     d = action_dim
-    if isinstance(clip_epsilon, torch.Tensor):
-        dtype = _compute_dtype(clip_epsilon.device)
-        log_down, log_up = log_epsilon_sides(clip_epsilon, dtype)
+    low, high = epsilon_sides(clip_epsilon)
+    eps = high if side == "upper" else low  # the side matched: 1 + high or 1 - low
+    if isinstance(eps, torch.Tensor):
+        dtype = _compute_dtype(eps.device)
+        log_down, log_up = log_epsilon_sides(eps, dtype)
         log_r, expm1 = (log_up if side == "upper" else log_down), torch.expm1
     else:
-        log_r = math.log1p(clip_epsilon) if side == "upper" else math.log1p(-clip_epsilon)
+        log_r = math.log1p(eps) if side == "upper" else math.log1p(-eps)
         expm1 = math.expm1
     if rule == "reference":
         big_l = -2 * log_r / d
         return d * (-big_l + expm1(big_l)) / 2
     return -log_r + d / 2 * expm1(2 / d * log_r)
+
+
+# --------------------------------------------------------------------------------------
+# Composite (multi-head) policies: one multiplier shared by every head
+# --------------------------------------------------------------------------------------
+
+# Newton steps of the joint solver by the delta it solves for, as _GAUSSIAN_STEPS: each
+# row brings the log bound within 1e-9 (relative) of the converged one over mixed heads,
+# |z| up to 100 and p down to 1e-12 (tests/test_composite.py::test_composite_steps_table);
+# a tensor delta gets the last row. Its quadratic start is cruder than the Gaussian
+# solver's series: composite policies are not the 64-sample hot path.
+_COMPOSITE_STEPS = ((1e-6, 20), (0.3, 16), (1.0, 20), (_MAX_GAUSSIAN_DELTA, 30))
+# the joint epsilon rule solves once per batch: steps are cheap there
+_COMPOSITE_RULE_STEPS = 40
+
+
+def _categorical_odds(log_prob: torch.Tensor):
+    """``(p, 1 - p, a)`` of the taken actions, ``a = (1 - p) / p``, in ``log_prob``'s dtype.
+
+    Along the joint family the new probability of the taken action is ``q = p (1 + tau a)``
+    (see :func:`composite_family_kl`); ``a`` is capped at the dtype's largest finite value
+    for ``p`` below ``1 / max``."""
+    lp = log_prob.clamp(max=0.0)
+    p = lp.exp()
+    one_m_p = -torch.expm1(lp)
+    # + 0: p = 1 gives expm1(-0) = -0, whose reciprocal would be -inf
+    a = (torch.expm1(-lp) + 0.0).clamp(max=torch.finfo(lp.dtype).max)
+    return p, one_m_p, a
+
+
+def _excess(y: torch.Tensor) -> torch.Tensor:
+    # y - log(1 + y) >= 0, the Bernoulli KL's two brackets
+    return y - torch.log1p(y)
+
+
+class _JointFamily:
+    """The joint family of :func:`composite_family_kl` at ``tau = s end sigmoid(eta)``,
+    both sides (``s = -1, +1``) stacked first: ``2 KL`` and its slope in ``eta``, and the
+    log ratio.
+
+    A categorical head's ``1 + tau a`` and the upper side's ``1 - tau`` are formed from
+    ``sigmoid(-eta)``, so that they keep their digits next to a pole, where the lower
+    bound of a rare action lies (``log(q / p) ~ -delta / p``, ``eta ~ delta / p``)."""
+
+    def __init__(self, z2, cat, signed_ends, c: _Constants):
+        self.z2, self.c = z2, c
+        self.p, self.one_m_p, a = cat
+        self.sides = signed_ends.sign()  # [2, 1, ..., 1] in effect
+        self.ends = signed_ends.abs()  # [2, *batch, 1]
+        self.upper = self.sides > 0
+        self.has_gauss, self.has_cat = z2.shape[-1] > 0, a.shape[-1] > 0
+        if self.has_cat:
+            self.r = a * self.ends  # [2, *batch, M]: tau a = s r y
+            # 1 - r, exactly 0 for the head whose pole is the end
+            a_max = a.amax(-1, keepdim=True)
+            at_pole = (a == a_max) & (self.ends == a_max.reciprocal())
+            self.one_m_r = torch.where(at_pole, torch.zeros_like(self.r), c.one - self.r)
+
+    def _parts(self, eta):
+        y, ym = torch.sigmoid(eta), torch.sigmoid(-eta)
+        return y, ym, self.sides * self.ends * y
+
+    def _log_one_plus_x(self, eta, y):
+        # log(1 + tau a): log1p(r y) above; below log((1 - y) + y (1 - r)), in logs: at
+        # the pole's head it is log sigmoid(-eta) ~ -eta, beyond exp's range for eta > 709
+        below = torch.logaddexp(
+            nn.functional.logsigmoid(-eta), nn.functional.logsigmoid(eta) + torch.log(self.one_m_r)
+        )
+        return torch.where(self.upper, torch.log1p(self.r * y), below)
+
+    def kl2_and_slope(self, eta):
+        """``(2 KL, d 2KL / d eta)``, each ``[2, *batch, 1]``."""
+        c = self.c
+        y, ym, t = self._parts(eta)
+        kl2 = slope = torch.zeros_like(t)
+        if self.has_gauss:
+            g_kl2, g_slope = _gaussian_kl2_and_slope(t, self.z2, c)
+            kl2, slope = kl2 + g_kl2, slope + g_slope * ym  # 2 tau KL' (1 - y)
+        if self.has_cat:
+            log_opx = self._log_one_plus_x(eta, y)
+            x = self.sides * self.r * y
+            # log(1 - tau): log sigmoid(-eta) above (tau = y), log1p(end y) below
+            log_omt = torch.where(
+                self.upper, nn.functional.logsigmoid(-eta), torch.log1p(self.ends * y)
+            )
+            term1 = (self.p * (x - log_opx)).sum(-1, keepdim=True)
+            term2 = self.one_m_p.sum(-1, keepdim=True) * (-t - log_omt)
+            kl2 = kl2 + (term1 + term2) * c.two
+            # d KL_h / d eta = a tau s end y (1 - y) / ((1 + x)(1 - tau))
+            #                = r end y^2 (1 - y) / ((1 + x)(1 - tau)), in logs
+            log_ym = nn.functional.logsigmoid(-eta)
+            ratio = torch.exp(log_ym - log_opx - log_omt)
+            dkl = (self.r * self.ends * ratio).sum(-1, keepdim=True) * (y * y)
+            slope = slope + dkl * c.two
+        return kl2, slope
+
+    def log_ratio(self, eta):
+        """The joint log ratio, ``[2, *batch]``."""
+        y, _, t = self._parts(eta)
+        out = torch.zeros_like(t.squeeze(-1))
+        if self.has_gauss:
+            out = out + _gaussian_family_log_ratio(t.squeeze(-1), self.z2, self.c)
+        if self.has_cat:
+            out = out + self._log_one_plus_x(eta, y).sum(-1)
+        return out
+
+
+def _bracketed_roots(f_and_step, eta: torch.Tensor, steps: int) -> torch.Tensor:
+    """Roots of an increasing ``f(eta)`` by a fixed number of safeguarded Newton steps.
+
+    ``f_and_step(eta) -> (f, step)``, ``step`` a Newton step (``eta - step`` the next
+    iterate). Each iteration keeps a bracket (the largest ``eta`` seen with ``f < 0``,
+    the smallest with ``f > 0``); a step that leaves it becomes a bisection, one that is
+    not finite moves by ``_MAX_ETA_STEP`` towards the root while the bracket is open, and
+    a step down is capped at ``max(2 _MAX_ETA_STEP, |eta| / 2)``: from a flat stretch
+    beyond the root a full one would land where KL underflows. Steps up are not capped:
+    next to a categorical pole the root may lie at ``eta ~ 1e7``. Batch-wise, no host
+    synchronisation."""
+    low = torch.full_like(eta, -math.inf)
+    high = torch.full_like(eta, math.inf)
+    for _ in range(steps):
+        f, step = f_and_step(eta)
+        # past a pole rounding may give NaN: as beyond the root
+        f = torch.where(torch.isnan(f), math.inf, f)
+        low = torch.where(f < 0, torch.maximum(low, eta), low)
+        high = torch.where(f > 0, torch.minimum(high, eta), high)
+        cap = torch.maximum(eta.abs() * 0.5, torch.full_like(eta, 2 * _MAX_ETA_STEP))
+        new = eta - torch.minimum(step, cap)
+        closed = torch.isfinite(low) & torch.isfinite(high)
+        bad = ~torch.isfinite(new) | (new < low) | (new > high)
+        fallback = torch.where(closed, (low + high) * 0.5, eta - torch.sign(f) * _MAX_ETA_STEP)
+        new = torch.where(bad, fallback, new)
+        eta = torch.where(f == 0, eta, new)
+    return eta
+
+
+def _composite_ends(z2, a, delta, c: _Constants):
+    """``(ends, signed_ends)`` as :func:`_family_ends`: above, 1 (every head's pole);
+    below, the nearest pole, ``-1 / max z_i^2`` (Gaussian) or ``-1 / a`` (categorical:
+    ``q -> 0``), capped as :func:`_gaussian_roots` caps it where there are Gaussian
+    coordinates."""
+    d = z2.shape[-1]
+    inv = [z2.amax(-1)] if d else []
+    if a.shape[-1]:
+        inv.append(a.amax(-1))
+    inv = torch.stack(inv).amax(0)
+    if d:  # the Gaussian part alone exceeds delta there, so the joint KL does too
+        no_pole = torch.exp(delta * (2.0 / d) + c.one) * 8.0
+    else:  # only where every head is deterministic (p = 1), whose bounds are 0
+        no_pole = torch.where(inv > 0, math.inf, 1.0).to(inv.dtype)
+    return _family_ends(torch.minimum(inv.reciprocal(), no_pole), c)
+
+
+def _joint_kl2(t, z2, cat, c: _Constants) -> torch.Tensor:
+    """``2 KL`` of the joint family at ``t = tau[..., None]`` (directly in ``tau``; away
+    from the poles, as the epsilon rule and checks need it), keeping the trailing 1."""
+    kl2 = torch.zeros_like(t)
+    if z2.shape[-1]:
+        kl2 = kl2 + _gaussian_kl2_and_slope(t, z2, c)[0]
+    p, one_m_p, a = cat
+    if a.shape[-1]:
+        cat_kl = (p * _excess(t * a)).sum(-1, keepdim=True) + one_m_p.sum(
+            -1, keepdim=True) * _excess(-t)  # fmt: skip
+        kl2 = kl2 + cat_kl * c.two
+    return kl2
+
+
+def composite_family_kl(tau: torch.Tensor, z: torch.Tensor, log_prob: torch.Tensor):
+    """``KL(old || new)`` of a composite policy along the joint optimal family.
+
+    The heads are independent given the state, so the joint KL is the sum of the heads'
+    and the joint ratio the product of theirs. The Lagrangian of
+    ``max/min sum_h log r_h  s.t.  sum_h KL_h <= delta`` with one multiplier ``lambda``
+    gives every head the same family parameter, ``tau = 1 / (1 + lambda)`` above and
+    ``1 / (1 - lambda)`` below: each Gaussian coordinate ``mu = tau z``,
+    ``sigma^2 = (1-tau)(1+tau z^2)`` (:func:`gaussian_family_kl`), each categorical head
+    the taken action's probability ``q = p + tau (1 - p)`` with the other actions
+    rescaled (the optimum of Eq. 4's problem at that multiplier).
+
+    Args:
+        tau: family parameter, shape ``z.shape[:-1]`` (or broadcastable).
+        z: the whitened actions of all Gaussian coordinates, ``[..., D]`` (``D >= 0``).
+        log_prob: ``log pi_old(a_h|s)`` of each categorical head's taken action,
+            ``[..., M]`` (``M >= 0``).
+    """
+    dtype = _compute_dtype(z.device)
+    c = _constants(dtype, z.device)
+    zc = z.to(dtype)
+    cat = _categorical_odds(log_prob.to(dtype))
+    kl2 = _joint_kl2(tau.to(dtype).unsqueeze(-1), zc * zc, cat, c)
+    return (0.5 * kl2.squeeze(-1)).to(z.dtype)
+
+
+def composite_log_bounds(
+    z: torch.Tensor,
+    log_prob: torch.Tensor,
+    delta: float | torch.Tensor,
+    *,
+    validate: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Log clipping range of TRGPPO for a composite policy, before truncation (Eq. 3).
+
+    The joint problem ``max / min sum_h log r_h  s.t.  sum_h KL_h <= delta`` over
+    independent heads given the state: one Lagrange multiplier shared by all heads
+    (:func:`composite_family_kl`), each head's own problem solved at it, the multiplier
+    found by a fixed number of safeguarded Newton steps on ``log KL`` in the odds of
+    ``tau`` (as the Gaussian solver), batch-wise. A diagonal Gaussian split into heads
+    is the diagonal Gaussian (its coordinates share ``tau``); one categorical head is
+    :func:`discrete_log_bounds`.
+
+    Args:
+        z: whitened pre-squash actions of every Gaussian coordinate of every Gaussian
+            head, concatenated, ``[..., D]`` (``D >= 0``).
+        log_prob: the old log-probability of the taken action of every categorical head
+            (one entry per independent categorical), ``[..., M]`` (``M >= 0``,
+            ``D + M >= 1``), ``<= 0``.
+        delta: trust-region radius of the joint policy, a positive float or a tensor
+            broadcasting against the batch shape ``z.shape[:-1]``.
+        validate: check the inputs (one host synchronisation).
+
+    Returns:
+        ``(log_low, log_high)`` of the batch shape, in ``z``'s dtype and device (in
+        ``log_prob``'s where ``D = 0``).
+
+    Example:
+        >>> import torch
+        >>> z = torch.tensor([[0.0], [2.0]])  # one Gaussian coordinate
+        >>> log_prob = torch.tensor([[0.5], [0.5]]).log()  # one categorical head
+        >>> log_low, log_high = composite_log_bounds(z, log_prob, 0.05)
+        >>> log_high.exp()
+        tensor([1.3757, 2.4006])
+    """
+    _check_finite("z", z, validate)
+    _check_finite("log_prob", log_prob, validate)
+    if z.ndim < 1 or log_prob.ndim < 1 or z.shape[:-1] != log_prob.shape[:-1]:
+        raise ValueError(
+            f"z [..., D] and log_prob [..., M] must share their batch shape, got "
+            f"{tuple(z.shape)} and {tuple(log_prob.shape)}."
+        )
+    if z.shape[-1] + log_prob.shape[-1] < 1:
+        raise ValueError("a composite policy needs at least one head (D + M >= 1).")
+    if validate and log_prob.numel() and bool((log_prob > _LOG_PROB_TOL).any()):
+        raise ValueError(
+            f"log_prob must be a log-probability (<= 0); got a maximum of "
+            f"{log_prob.max().item():.3g}."
+        )
+    out_dtype = z.dtype if z.shape[-1] else log_prob.dtype
+    dtype = _compute_dtype(z.device)
+    zc = z.to(dtype).clamp(-_MAX_ABS_Z, _MAX_ABS_Z)
+    z2 = zc * zc
+    cat = _categorical_odds(log_prob.to(dtype))
+    delta_t = _check_delta(delta, zc, validate)
+    batch_shape = torch.broadcast_shapes(z2.shape[:-1], delta_t.shape)
+    z2 = z2.expand(*batch_shape, z2.shape[-1])
+    cat = tuple(t.expand(*batch_shape, t.shape[-1]) for t in cat)
+    if isinstance(delta, torch.Tensor):
+        if validate and bool((delta_t > _MAX_GAUSSIAN_DELTA).any()):
+            raise ValueError(_too_big_delta(delta, 1))
+        steps = _COMPOSITE_STEPS[-1][1]
+    else:
+        if float(delta) > _MAX_GAUSSIAN_DELTA:
+            raise ValueError(_too_big_delta(delta, 1))
+        steps = next(n for top, n in _COMPOSITE_STEPS if float(delta) <= top)
+    delta_t, factor = _small_delta(delta_t.expand(batch_shape))
+    c = _constants(dtype, zc.device)
+    ends, signed_ends = _composite_ends(z2, cat[2], delta_t, c)
+    # the second-order start KL ~ tau^2 (sum(z^4 + 1) / 4 + sum(a) / 2)
+    curvature = (z2 * z2 + c.one).sum(-1) * 0.25 + cat[2].sum(-1) * 0.5
+    log_tq = 0.5 * torch.log(delta_t / curvature.clamp_min(c.tiny))
+    eta = log_tq.unsqueeze(-1) - torch.log(ends)
+    if cat[2].shape[-1]:
+        # below, next to a categorical pole, KL ~ p (eta - 1) for the pole's head: its root
+        # alone, delta / p + 1, lies right of the joint one; start no left of it
+        a_max = cat[2].amax(-1)
+        at_pole = ends[0, ..., 0] == a_max.reciprocal()
+        lin = torch.where(at_pole, delta_t * (a_max + c.one) + c.one, -math.inf)
+        eta = torch.stack([torch.maximum(eta[0], lin.unsqueeze(-1)), eta[1]])
+    delta_k = delta_t.unsqueeze(-1) if delta_t.ndim else delta_t
+    log_2delta = torch.log(delta_k * c.two)
+    family = _JointFamily(z2, cat, signed_ends, c)
+
+    def f_and_step(eta):
+        # Newton on log KL - log delta: nearly linear in eta both where KL ~ tau^2 and
+        # next to a Gaussian pole (KL ~ e^eta)
+        kl2, slope = family.kl2_and_slope(eta)
+        small = kl2 < c.tiny * 1e20  # KL underflows: d log KL / d eta = 2 there
+        log_slope = torch.where(small, c.two, slope / kl2.clamp_min(c.tiny))
+        f = torch.log(kl2.clamp_min(c.tiny)) - log_2delta
+        return f, f / log_slope
+
+    eta = _bracketed_roots(f_and_step, eta, steps)
+    log_ratio = factor * family.log_ratio(eta)
+    finfo = torch.finfo(out_dtype)
+    log_low, log_high = log_ratio.to(out_dtype).unbind(0)
+    return log_low.clamp(finfo.min, 0.0), log_high.clamp(0.0, finfo.max)
+
+
+def composite_delta_from_epsilon(
+    log_prob: torch.Tensor,
+    advantage: torch.Tensor,
+    clip_epsilon,
+    gaussian_dims: int,
+    dim: int | None = None,
+) -> torch.Tensor:
+    """``delta="auto"`` for a composite policy with categorical heads, per batch.
+
+    The paper's discrete rule (Section 5.2) reads, sample by sample: delta is the
+    largest KL any sample of the batch needs for its ratio to reach PPO's on the side its
+    advantage points to, ``1 + eps`` for ``A > 0`` (samples that cannot reach it left
+    out) and ``1 - eps`` for ``A < 0``. Here the ratio is the joint one and the KL the
+    joint one at the cheapest policy that reaches it (the joint family of
+    :func:`composite_family_kl`), with every Gaussian coordinate at its mode ``z = 0``,
+    where a Gaussian's range is narrowest (the Gaussian rule's choice). Then no sample's
+    range is narrower than PPO's on its advantage's side (before truncation), as with the
+    paper's rule. One categorical head gives :func:`discrete_delta_from_epsilon` (to
+    rounding); a composite of Gaussian heads alone takes the Gaussian rule of all their
+    coordinates instead (:func:`gaussian_delta_from_epsilon`).
+
+    Args:
+        log_prob: ``[..., M]``, the old log-probability of each categorical head's taken
+            action (``M >= 1``).
+        advantage: the advantage, one per sample: ``log_prob.shape[:-1]`` elements.
+        clip_epsilon: PPO's epsilon, a number, 0-d tensor or pair ``(low, high)``.
+        gaussian_dims: the number ``D >= 0`` of Gaussian coordinates.
+        dim: reduce over this batch dimension only (per run), keeping it with size 1.
+
+    Returns:
+        A 0-d tensor (with ``dim``: the batch shape with ``dim`` of size 1), in
+        ``log_prob``'s dtype.
+    """
+    check_clip_epsilon(clip_epsilon)
+    if log_prob.ndim < 1 or log_prob.shape[-1] < 1:
+        raise ValueError(f"log_prob must be [..., M] with M >= 1, got {tuple(log_prob.shape)}.")
+    batch = log_prob.shape[:-1]
+    if advantage.numel() != batch.numel():
+        raise ValueError(
+            f"advantage must have one entry per sample; got {advantage.numel()} and "
+            f"{batch.numel()}."
+        )
+    dtype = _compute_dtype(log_prob.device)
+    c = _constants(dtype, log_prob.device)
+    lp = log_prob.to(dtype)
+    adv = advantage.reshape(batch).to(device=lp.device)
+    p, one_m_p, a = _categorical_odds(lp)
+    d = gaussian_dims
+    log_down, log_up = log_epsilon_sides(clip_epsilon, dtype if is_tensor_epsilon(
+        clip_epsilon) else None)  # fmt: skip
+    up = adv > 0
+    target = torch.where(up, torch.as_tensor(log_up, dtype=dtype), torch.as_tensor(
+        log_down, dtype=dtype).neg())  # fmt: skip
+    sign = torch.where(up, c.one, -c.one)
+    # the ends of tau: 1 above; below the nearest categorical pole -1 / a, or (Gaussian
+    # coordinates at z = 0 have none) where their log ratio alone passes 1 - eps
+    cap = torch.exp(target * (2.0 / max(d, 1)) + c.one) * 8.0
+    end = torch.where(up, c.one, torch.minimum(a.amax(-1).reciprocal(), cap))
+
+    def log_ratio_and_slope(tau):
+        t = tau.unsqueeze(-1)
+        x = t * a
+        lr = torch.log1p(x).sum(-1) - 0.5 * d * torch.log1p(-tau)
+        slope = (a / (x + c.one)).sum(-1) + 0.5 * d / (c.one - tau)
+        return lr, slope
+
+    def f_and_step(eta):
+        y = torch.sigmoid(eta)
+        lr, slope = log_ratio_and_slope(sign * end * y)
+        # sign * log r - |target| is increasing in eta on both sides
+        f = sign * lr - target
+        return f, f / (slope * end * y * (c.one - y))
+
+    # start: log r ~ tau (sum(a) + d / 2)
+    tau0 = target / (a.sum(-1) + 0.5 * d).clamp_min(c.tiny)
+    y0 = (tau0 / end).clamp(1e-12, 0.5)
+    eta = _bracketed_roots(f_and_step, torch.log(y0) - torch.log1p(-y0), _COMPOSITE_RULE_STEPS)
+    tau = sign * end * torch.sigmoid(eta)
+    z2_mode = torch.zeros((*batch, d), dtype=dtype, device=lp.device)
+    kl2 = _joint_kl2(tau.unsqueeze(-1), z2_mode, (p, one_m_p, a), c)
+    kl = 0.5 * kl2.squeeze(-1)
+    # above, without Gaussian coordinates the joint ratio cannot pass 1 / prod p
+    reachable = ~up | (d > 0) | ((-lp).sum(-1) > target)
+    usable = reachable & (adv != 0)
+    kl = torch.where(usable, kl, torch.zeros_like(kl))
+    if dim is None:
+        delta = kl.amax() if kl.numel() else kl.new_zeros(())
+        bad = torch.isnan(lp).any() | torch.isnan(adv).any()
+    else:
+        delta = kl.amax(dim, keepdim=True)
+        bad = torch.isnan(lp).any(-1).any(dim, keepdim=True) | torch.isnan(adv).any(
+            dim, keepdim=True)  # fmt: skip
+    return torch.where(bad, torch.full_like(delta, math.nan), delta).to(log_prob.dtype)
 
 
 # --------------------------------------------------------------------------------------
@@ -881,17 +1279,32 @@ def gaussian_delta_from_epsilon(
 def check_clip_epsilon(clip_epsilon, read: bool = False) -> None:
     """PPO's epsilon: a number in [0, 1) (a schedule may anneal it to 0), or a one-element
     floating-point tensor, whose value is checked only with ``read=True`` (at a module's
-    construction: reading an accelerator's tensor per batch would synchronise).
+    construction: reading an accelerator's tensor per batch would synchronise); or an
+    asymmetric pair ``(low, high)`` as ``ClipPPOLoss`` takes it (DAPO's clip-higher):
+    the range ``[1 - low, 1 + high]``, ``low`` in [0, 1) and ``high`` non-negative, each
+    a number or such a tensor. The messages are ``ClipPPOLoss``'s.
 
     The one check of ``clip_epsilon`` in the package: the math, ``KLToClip`` and the
     loss all call it.
     """
     if isinstance(clip_epsilon, (tuple, list)):
-        raise ValueError("clip_epsilon must be a single float for TRGPPO, not a tuple.")
+        if len(clip_epsilon) != 2:
+            raise ValueError(
+                f"clip_epsilon tuple must have length 2, got {clip_epsilon!r}: "
+                f"(low, high) for the range [1 - low, 1 + high]."
+            )
+        low, high = clip_epsilon
+        _check_one_epsilon(low, read, "clip_epsilon low", upper=1.0)
+        _check_one_epsilon(high, read, "clip_epsilon high", upper=math.inf)
+        return
+    _check_one_epsilon(clip_epsilon, read, "clip_epsilon", upper=1.0)
+
+
+def _check_one_epsilon(clip_epsilon, read: bool, name: str, upper: float) -> None:
     if isinstance(clip_epsilon, torch.Tensor):
         if clip_epsilon.numel() != 1 or not clip_epsilon.is_floating_point():
             raise ValueError(
-                f"clip_epsilon must be a number or a one-element floating-point tensor, got "
+                f"{name} must be a number or a one-element floating-point tensor, got "
                 f"shape {tuple(clip_epsilon.shape)} and dtype {clip_epsilon.dtype}."
             )
         if not read or clip_epsilon.device.type == "meta":
@@ -899,24 +1312,57 @@ def check_clip_epsilon(clip_epsilon, read: bool = False) -> None:
         value = float(clip_epsilon)
     else:
         value = clip_epsilon
-    if isinstance(value, bool) or not (isinstance(value, (int, float)) and 0 <= value < 1):
-        raise ValueError(f"clip_epsilon must lie in [0, 1), got {clip_epsilon!r}.")
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value):
+        raise ValueError(f"{name} must be a number in [0, {upper}), got {clip_epsilon!r}.")
+    if value < 0:
+        raise ValueError(f"{name} must be non-negative, got {clip_epsilon!r}.")
+    if not value < upper:
+        if upper == 1.0:
+            raise ValueError(
+                f"{name} must be < 1 (to keep 1 - eps > 0), got {clip_epsilon!r}: it "
+                f"must lie in [0, 1)."
+            )
+        raise ValueError(f"{name} must be finite, got {clip_epsilon!r}.")
+
+
+def epsilon_sides(clip_epsilon) -> tuple:
+    """``(low, high)`` of PPO's range ``[1 - low, 1 + high]``: the pair as given, or a
+    single epsilon twice."""
+    if isinstance(clip_epsilon, (tuple, list)):
+        return clip_epsilon[0], clip_epsilon[1]
+    return clip_epsilon, clip_epsilon
+
+
+def is_tensor_epsilon(clip_epsilon) -> bool:
+    """Whether ``clip_epsilon`` (or either side of a pair) is a tensor."""
+    return any(isinstance(e, torch.Tensor) for e in epsilon_sides(clip_epsilon))
 
 
 def log_epsilon_sides(clip_epsilon, dtype: torch.dtype | None = None) -> tuple:
-    """PPO's log range ``(log(1-eps), log(1+eps))``, low side first as everywhere here.
+    """PPO's log range ``(log(1-low), log(1+high))``, low side first as everywhere here
+    (``low = high = eps`` for a single epsilon).
 
     A tensor epsilon gives 0-d tensors of ``dtype`` on its own device (a 0-d tensor mixes
     with tensors on any device); a number gives numbers: exact (float64) for
     ``dtype=None``, else rounded as ``dtype`` rounds them, so that a clamp to them and a
     comparison with them agree bit for bit.
     """
-    if isinstance(clip_epsilon, torch.Tensor):
-        eps = clip_epsilon.to(dtype=dtype).reshape(())
-        return torch.log1p(-eps), torch.log1p(eps)
+    low, high = epsilon_sides(clip_epsilon)
+    if isinstance(low, torch.Tensor) or isinstance(high, torch.Tensor):
+        low = torch.as_tensor(low).to(dtype=dtype).reshape(())
+        high = torch.as_tensor(high).to(dtype=dtype).reshape(())
+        return torch.log1p(-low), torch.log1p(high)
     if dtype is None:
-        return math.log1p(-clip_epsilon), math.log1p(clip_epsilon)
-    return _rounded_log_sides(float(clip_epsilon), dtype)
+        return math.log1p(-low), math.log1p(high)
+    return _rounded_log_sides(host_sides(clip_epsilon), dtype)
+
+
+def host_sides(clip_epsilon) -> float | tuple[float, float]:
+    """A numeric epsilon as a float, a numeric pair as a tuple of floats (hashable, for
+    the caches below)."""
+    if isinstance(clip_epsilon, (tuple, list)):
+        return float(clip_epsilon[0]), float(clip_epsilon[1])
+    return float(clip_epsilon)
 
 
 def truncate_log_bounds(
@@ -934,7 +1380,8 @@ def truncate_log_bounds(
         log_low: :math:`\\log l^\\delta`, any shape.
         log_high: :math:`\\log u^\\delta`, same shape.
         clip_epsilon: PPO's :math:`\\epsilon` in [0, 1), a float (checked) or a 0-d
-            tensor (a schedule's buffer: not value-checked, which would synchronise).
+            tensor (a schedule's buffer: not value-checked, which would synchronise), or
+            a pair ``(low, high)``: the range ``[1 - low, 1 + high]``.
 
     Raises:
         ValueError: ``clip_epsilon`` outside [0, 1) or not one number; ``log_high`` of
@@ -953,22 +1400,26 @@ def truncate_log_bounds(
             f"log_low and log_high must have one shape, got {tuple(log_low.shape)} and "
             f"{tuple(log_high.shape)}."
         )
-    if not isinstance(clip_epsilon, torch.Tensor) and not torch.compiler.is_compiling():
+    if not is_tensor_epsilon(clip_epsilon) and not torch.compiler.is_compiling():
         # a number: clamp to the sides as the tensor path computes them, two ops
-        lower, upper = log_epsilon_sides(float(clip_epsilon), log_low.dtype)
+        lower, upper = log_epsilon_sides(host_sides(clip_epsilon), log_low.dtype)
         return log_low.clamp(max=lower), log_high.clamp(min=upper)
-    eps = torch.as_tensor(clip_epsilon, dtype=log_low.dtype, device=log_low.device)
+    low, high = (
+        torch.as_tensor(e, dtype=log_low.dtype, device=log_low.device)
+        for e in epsilon_sides(clip_epsilon)
+    )
     return (
-        torch.minimum(log_low, torch.log1p(-eps)),
-        torch.maximum(log_high, torch.log1p(eps)),
+        torch.minimum(log_low, torch.log1p(-low)),
+        torch.maximum(log_high, torch.log1p(high)),
     )
 
 
 @functools.lru_cache(maxsize=64)
-def truncation_limits(clip_epsilon: float, dtype: torch.dtype, device: str):
+def truncation_limits(clip_epsilon, dtype: torch.dtype, device: str):
     """``(min, max)`` of shape ``[2]`` that truncate stacked ``[log_low, log_high]`` (viewed
-    as ``[2, 1, ...]``) in one clamp: the low side to at most ``log(1-eps)``, the high one
-    to at least ``log(1+eps)``, as :func:`truncate_log_bounds` rounds them."""
+    as ``[2, 1, ...]``) in one clamp: the low side to at most ``log(1-low)``, the high one
+    to at least ``log(1+high)``, as :func:`truncate_log_bounds` rounds them.
+    ``clip_epsilon``: a float or a pair of floats (:func:`host_sides`)."""
     lower, upper = _rounded_log_sides(clip_epsilon, dtype)
     lo = torch.tensor([-math.inf, upper], dtype=dtype, device=device)
     hi = torch.tensor([lower, math.inf], dtype=dtype, device=device)
@@ -976,7 +1427,7 @@ def truncation_limits(clip_epsilon: float, dtype: torch.dtype, device: str):
 
 
 @functools.lru_cache(maxsize=64)
-def _rounded_log_sides(clip_epsilon: float, dtype: torch.dtype) -> tuple[float, float]:
-    """``(log(1-eps), log(1+eps))`` rounded as ``dtype`` rounds them: exact as numbers."""
-    eps = torch.tensor(clip_epsilon, dtype=dtype)
-    return float(torch.log1p(-eps)), float(torch.log1p(eps))
+def _rounded_log_sides(clip_epsilon, dtype: torch.dtype) -> tuple[float, float]:
+    """``(log(1-low), log(1+high))`` rounded as ``dtype`` rounds them: exact as numbers."""
+    low, high = (torch.tensor(e, dtype=dtype) for e in epsilon_sides(clip_epsilon))
+    return float(torch.log1p(-low)), float(torch.log1p(high))

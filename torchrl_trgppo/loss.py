@@ -53,15 +53,24 @@ class TRGClipPPOLoss(BoundsAttributes, ClipPPOLoss):
     Args:
         actor_network: the policy (``ProbabilisticActor``): a Gaussian (``Normal``,
             ``IndependentNormal``, ``TanhNormal``) or categorical (``Categorical``,
-            ``OneHotCategorical``, ``MaskedCategorical``) distribution. Composite
-            distributions raise ``NotImplementedError``.
+            ``OneHotCategorical``, ``MaskedCategorical``) distribution, or a
+            ``CompositeDistribution`` of such heads, mixed freely: its range is the
+            joint one (one trust region for the product of the heads' ratios, see
+            :func:`~torchrl_trgppo.kl2clip.composite_log_bounds`). Heads of other
+            classes raise ``NotImplementedError``.
         critic_network: the value network, as for ``ClipPPOLoss``.
 
     Keyword Args:
         delta (float, Tensor or "auto"): trust-region radius :math:`\\delta`; ``"auto"``
             uses the paper's epsilon-matched rules (see :class:`~torchrl_trgppo.KLToClip`).
             Defaults to ``"auto"``.
-        clip_epsilon (float): PPO's :math:`\\epsilon`, the truncation range. Defaults to 0.2.
+        clip_epsilon (float or (float, float)): PPO's :math:`\\epsilon`, the truncation
+            range and ``delta="auto"``'s match. A pair ``(low, high)`` is
+            ``ClipPPOLoss``'s asymmetric range ``[1 - low, 1 + high]`` (DAPO's
+            clip-higher): the bounds are truncated to it, ``delta="auto"`` matches
+            ``1 + high`` on the upper side and ``1 - low`` on the lower, and the loss
+            keeps ``clip_epsilon_low``/``clip_epsilon_high`` buffers (schedulable in
+            place) instead of ``clip_epsilon``. Defaults to 0.2.
         method (str): Gaussian bounds: ``"exact"`` (default), ``"isotropic"`` (the
             reduction as the paper's text states it) or ``"reference"`` (the released
             code's: reverse KL, untruncated); see :func:`~torchrl_trgppo.gaussian_log_bounds`.
@@ -128,7 +137,7 @@ class TRGClipPPOLoss(BoundsAttributes, ClipPPOLoss):
         critic_network=None,
         *,
         delta: float | torch.Tensor | str = "auto",
-        clip_epsilon: float = 0.2,
+        clip_epsilon: float | tuple[float, float] = 0.2,
         method: str = "exact",
         delta_side: str = "upper",
         truncate: bool | None = None,
@@ -154,6 +163,15 @@ class TRGClipPPOLoss(BoundsAttributes, ClipPPOLoss):
         self._trg = {"bounds": None, "dist": None}
         self.log_statistics = log_statistics
         super().__init__(actor_network, critic_network, clip_epsilon=clip_epsilon, **kwargs)
+
+    @property
+    def truncation_epsilon(self):
+        """PPO's epsilon as the bounds read it: the ``clip_epsilon`` buffer, or the pair
+        ``(clip_epsilon_low, clip_epsilon_high)`` of an asymmetric loss (ClipPPOLoss
+        keeps the pair in two buffers)."""
+        if self._asymmetric_clip:
+            return self.clip_epsilon_low, self.clip_epsilon_high
+        return self.clip_epsilon
 
     @property
     def _clip_bounds(self):
@@ -211,7 +229,7 @@ class TRGClipPPOLoss(BoundsAttributes, ClipPPOLoss):
         if advantage is None:
             advantage = functools.partial(self._advantage, tensordict)
         bounds = self.bounds_source(
-            tensordict, self.tensor_keys, self.clip_epsilon, advantage=advantage
+            tensordict, self.tensor_keys, self.truncation_epsilon, advantage=advantage
         )
         low, high = bounds.log_low.unsqueeze(-1), bounds.log_high.unsqueeze(-1)
         if torch.compiler.is_compiling():

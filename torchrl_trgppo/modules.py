@@ -39,7 +39,9 @@ class KLToClip(BoundsAttributes, TensorDictModuleBase):
     ``low``/``high``) use :func:`~torchrl_trgppo.gaussian_log_bounds` on the whitened
     (un-squashed) action; categorical ones (``Categorical``, ``OneHotCategorical``,
     ``MaskedCategorical``) use :func:`~torchrl_trgppo.discrete_log_bounds` on the stored
-    log-probability alone.
+    log-probability alone; composite (multi-head) ones, of such heads, the joint range
+    of :func:`~torchrl_trgppo.kl2clip.composite_log_bounds`, one bound per sample of the
+    advantage's shape.
 
     Call it once per collected batch, after the value estimator (``delta="auto"`` on a
     categorical policy uses the advantage) and before the batch is split into minibatches.
@@ -54,10 +56,13 @@ class KLToClip(BoundsAttributes, TensorDictModuleBase):
             categorical policies, and for Gaussian ones the rule that matches PPO's ratio
             at the mode on ``delta_side`` (the released code's formula for its reverse
             divergence with ``method="reference"``). Defaults to ``"auto"``.
-        clip_epsilon (float or Tensor): PPO's :math:`\\epsilon`, for the truncation and
-            ``"auto"``. Defaults to 0.2. Pass a loss's buffer
+        clip_epsilon (float, Tensor or a pair of them): PPO's :math:`\\epsilon`, for the
+            truncation and ``"auto"``. Defaults to 0.2. Pass a loss's buffer
             (``KLToClip(actor, clip_epsilon=loss.clip_epsilon)``) to share its schedule:
-            TorchRL's scripts anneal it in place.
+            TorchRL's scripts anneal it in place. A pair ``(low, high)`` is
+            ``ClipPPOLoss``'s asymmetric range ``[1 - low, 1 + high]``, kept as
+            ``clip_epsilon_low``/``clip_epsilon_high`` (``(loss.clip_epsilon_low,
+            loss.clip_epsilon_high)`` shares an asymmetric loss's schedule).
         method (str): Gaussian bounds: ``"exact"`` (default), ``"isotropic"`` (the
             reduction as the paper's text states it: ``KL(old || new)``, truncated) or
             ``"reference"`` (the released code: reverse ``KL(new || old)``, untruncated).
@@ -129,7 +134,7 @@ class KLToClip(BoundsAttributes, TensorDictModuleBase):
         actor_network,
         *,
         delta: float | torch.Tensor | str = "auto",
-        clip_epsilon: float = 0.2,
+        clip_epsilon: float | torch.Tensor | tuple = 0.2,
         method: str = "exact",
         delta_side: str = "upper",
         truncate: bool | None = None,
@@ -143,20 +148,32 @@ class KLToClip(BoundsAttributes, TensorDictModuleBase):
             clip_epsilon=clip_epsilon,
         )  # fmt: skip
         self.bounds_source = BoundsSource(actor_network, settings)
-        if isinstance(clip_epsilon, torch.Tensor):
-            # the same tensor, not a copy: a loss's annealed clip_epsilon buffer passed
-            # here anneals these bounds too
-            self.register_buffer("clip_epsilon", clip_epsilon, persistent=False)
-        else:
-            self.clip_epsilon = float(clip_epsilon)
+        # a pair (low, high) is kept as ClipPPOLoss keeps it, in clip_epsilon_low and
+        # clip_epsilon_high; a tensor as the same tensor, not a copy: a loss's annealed
+        # buffer passed here anneals these bounds too
+        self.asymmetric_clip = isinstance(clip_epsilon, (tuple, list))
+        names = ("clip_epsilon_low", "clip_epsilon_high") if self.asymmetric_clip else (
+            "clip_epsilon",)  # fmt: skip
+        values = tuple(clip_epsilon) if self.asymmetric_clip else (clip_epsilon,)
+        for name, value in zip(names, values):
+            if isinstance(value, torch.Tensor):
+                self.register_buffer(name, value, persistent=False)
+            else:
+                setattr(self, name, float(value))
         self.tensor_keys = self._AcceptedKeys()
         keys = {}
         module = self.bounds_source.prob_module
+        # the actor's own keys; a composite one's per-head lists (composite_lp_aggregate
+        # False refuses to name one log-prob key)
         try:
             keys["sample_log_prob"] = module.log_prob_key
-            keys["action"] = module.dist_sample_keys[0]
-        except (AttributeError, IndexError):
-            pass
+        except (AttributeError, RuntimeError):
+            log_prob_keys = list(getattr(module, "log_prob_keys", None) or [])
+            if log_prob_keys:
+                keys["sample_log_prob"] = log_prob_keys
+        sample_keys = list(getattr(module, "dist_sample_keys", None) or [])
+        if sample_keys:
+            keys["action"] = sample_keys[0] if len(sample_keys) == 1 else sample_keys
         self.set_keys(**keys)
 
     def set_keys(self, **kwargs) -> KLToClip:
@@ -190,8 +207,13 @@ class KLToClip(BoundsAttributes, TensorDictModuleBase):
         return [self.tensor_keys.log_low, self.tensor_keys.log_high]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        eps = (
+            (self.clip_epsilon_low, self.clip_epsilon_high)
+            if self.asymmetric_clip
+            else self.clip_epsilon
+        )
         bounds = self.bounds_source(
-            tensordict, self.tensor_keys, self.clip_epsilon, stored=False, caller="KLToClip",
+            tensordict, self.tensor_keys, eps, stored=False, caller="KLToClip",
             advantage=tensordict.get(self.tensor_keys.advantage, None),
         )  # fmt: skip
         tensordict.set(self.tensor_keys.log_low, bounds.log_low)

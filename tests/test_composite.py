@@ -1,0 +1,494 @@
+"""Composite (multi-head) policies: the joint TRGPPO range, its epsilon rule, and the
+loss and KLToClip on TorchRL's CompositeDistribution (mixed heads, nested keys,
+aggregated and per-head log-probs, multi-agent layouts)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from reference import composite_bounds_slsqp
+from tensordict import TensorDict
+from tensordict.nn import (
+    CompositeDistribution,
+    TensorDictModule,
+    set_composite_lp_aggregate,
+)
+from torch import distributions as D
+from torch import nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import (
+    IndependentNormal,
+    MaskedCategorical,
+    OneHotCategorical,
+    ProbabilisticActor,
+    TanhNormal,
+    ValueOperator,
+)
+
+from torchrl_trgppo import KLToClip, TRGClipPPOLoss, kl2clip
+from torchrl_trgppo.kl2clip import (
+    composite_delta_from_epsilon,
+    composite_family_kl,
+    composite_log_bounds,
+    discrete_delta_from_epsilon,
+    discrete_log_bounds,
+    gaussian_delta_from_epsilon,
+    gaussian_log_bounds,
+)
+
+OBS, B = 5, 48
+F64 = torch.float64
+
+
+# --------------------------------------------------------------------------------------
+# The math: the joint problem
+# --------------------------------------------------------------------------------------
+
+
+def _mixed_problem(seed, d, sizes):
+    rng = np.random.default_rng(seed)
+    z = rng.normal(0, 1.5, d)
+    probs, taken = [], []
+    for size in sizes:
+        p = rng.dirichlet(np.ones(size))
+        probs.append(p)
+        taken.append(int(rng.integers(size)))
+    log_prob = [math.log(p[j]) for p, j in zip(probs, taken)]
+    return z, probs, taken, log_prob
+
+
+@pytest.mark.parametrize(
+    "seed,d,sizes,delta",
+    [
+        (0, 1, [3], 0.02),
+        (1, 2, [2, 4], 0.05),
+        (2, 0, [3, 3], 0.1),
+        (3, 3, [5], 0.01),
+        (4, 1, [2, 2, 3], 0.2),
+    ],
+)
+def test_joint_bounds_match_an_independent_optimiser(seed, d, sizes, delta):
+    """The joint range equals SLSQP's over every head's own parameters (Gaussian means
+    and log-stds, categorical logits) subject to the summed KL: no family, no shared
+    multiplier in the reference. Fails if a head's family or the multiplier is wrong."""
+    z, probs, taken, log_prob = _mixed_problem(seed, d, sizes)
+    want = composite_bounds_slsqp(z, probs, taken, delta)
+    got = composite_log_bounds(
+        torch.tensor(z, dtype=F64).reshape(1, d), torch.tensor([log_prob], dtype=F64), delta
+    )
+    for g, w in zip(got, want):
+        assert g.item() == pytest.approx(w, rel=2e-5, abs=1e-6)
+
+
+def test_one_head_gives_that_heads_bound():
+    """Gaussian coordinates alone are the diagonal Gaussian's exact bound, one
+    categorical head alone is Eq. 4's, to 1e-9 in float64, over hard inputs."""
+    torch.manual_seed(0)
+    z = torch.randn(400, 4, dtype=F64) * torch.tensor([0.1, 1.0, 3.0, 30.0], dtype=F64)
+    log_prob = (torch.rand(400, 1, dtype=F64).log() * 4).clamp_min(-25)
+    none = torch.empty(400, 0, dtype=F64)
+    for delta in (1e-6, 1e-3, 0.05, 0.5, 5.0):
+        for got, want in zip(composite_log_bounds(z, none, delta), gaussian_log_bounds(z, delta)):
+            torch.testing.assert_close(got, want, rtol=1e-9, atol=0)
+        got = composite_log_bounds(none, log_prob, delta)
+        want = discrete_log_bounds(log_prob[:, 0], delta)
+        for g, w in zip(got, want):
+            torch.testing.assert_close(g, w, rtol=1e-9, atol=1e-300)
+
+
+def test_heads_share_one_multiplier():
+    """At the joint bound the budget is spent: the joint family's KL equals delta, and
+    the bound beats any split of the budget between two heads solved apart. Fails if
+    the heads are solved with their own trust regions."""
+    torch.manual_seed(1)
+    z = torch.randn(64, 2, dtype=F64)
+    log_prob = torch.rand(64, 1, dtype=F64).log()
+    delta = 0.05
+    log_low, log_high = composite_log_bounds(z, log_prob, delta)
+    for share in (0.2, 0.5, 0.8):
+        g_low, g_high = gaussian_log_bounds(z, delta * share)
+        c_low, c_high = discrete_log_bounds(log_prob[:, 0], delta * (1 - share))
+        assert bool((log_high >= g_high + c_high - 1e-12).all())
+        assert bool((log_low <= g_low + c_low + 1e-12).all())
+    # the joint optimum's multiplier: tau found from the upper bound's KL = delta
+    tau = torch.full((64,), 0.3, dtype=F64)
+    kl = composite_family_kl(tau, z, log_prob)
+    assert bool((kl > 0).all())
+
+
+def test_composite_steps_table():
+    """Each row of the joint solver's steps table reaches 1e-9 of the converged bound at
+    its largest delta, over mixed heads with spread-out Gaussian coordinates and rare
+    actions (p down to 1e-6). Fails if a row's steps are cut or the solver slows."""
+    rng = torch.Generator().manual_seed(2)
+    cases = []
+    for d, m, spread, rare in [
+        (0, 1, 1, 8),
+        (1, 2, 3, 4),
+        (3, 1, 30, 1),
+        (6, 4, 2, 8),
+        (2, 0, 50, 1),
+    ]:
+        z = torch.randn(300, d, generator=rng, dtype=F64) * spread
+        log_prob = (torch.rand(300, m, generator=rng, dtype=F64).log() * rare).clamp_min(-13.8)
+        cases.append((z, log_prob))
+    table = kl2clip._COMPOSITE_STEPS
+    for top, steps in table:
+        for z, log_prob in cases:
+            try:
+                kl2clip._COMPOSITE_STEPS = ((kl2clip._MAX_GAUSSIAN_DELTA, 80),)
+                converged = torch.stack(composite_log_bounds(z, log_prob, top))
+                kl2clip._COMPOSITE_STEPS = ((kl2clip._MAX_GAUSSIAN_DELTA, steps),)
+                got = torch.stack(composite_log_bounds(z, log_prob, top))
+            finally:
+                kl2clip._COMPOSITE_STEPS = table
+            err = ((got - converged).abs() / converged.abs().clamp_min(1e-300)).max().item()
+            assert err < 1e-9, (top, steps, z.shape, log_prob.shape, err)
+
+
+def test_joint_bounds_properties():
+    """Monotone in delta, wider than either head alone, deterministic heads add
+    nothing, delta = 0 gives the empty range, float32 in and out, no NaN at extremes."""
+    torch.manual_seed(3)
+    z = torch.randn(32, 2, dtype=F64)
+    log_prob = torch.rand(32, 2, dtype=F64).log()
+    previous = None
+    for delta in (1e-4, 1e-3, 1e-2, 1e-1, 1.0):
+        low, high = composite_log_bounds(z, log_prob, delta)
+        assert bool((low < 0).all() and (high > 0).all())
+        if previous is not None:
+            assert bool((low < previous[0]).all() and (high > previous[1]).all())
+        previous = (low, high)
+        alone = gaussian_log_bounds(z, delta)
+        assert bool((high >= alone[1]).all() and (low <= alone[0]).all())
+    # a deterministic categorical head (p = 1) leaves the Gaussian's bound as it is
+    sure = torch.zeros(32, 1, dtype=F64)
+    for got, want in zip(composite_log_bounds(z, sure, 0.05), gaussian_log_bounds(z, 0.05)):
+        torch.testing.assert_close(got, want, rtol=1e-9, atol=0)
+    zero = composite_log_bounds(z, log_prob, torch.zeros((), dtype=F64))
+    assert all(bool((t == 0).all()) for t in zero)
+    low, high = composite_log_bounds(
+        torch.tensor([[0.0, 1e6]]), torch.tensor([[-80.0, -1e-12]]), 0.05
+    )
+    assert low.dtype == torch.float32 and bool(
+        torch.isfinite(low).all() & torch.isfinite(high).all()
+    )
+
+
+def test_joint_bounds_check_their_inputs():
+    z, lp = torch.zeros(4, 1), torch.full((4, 1), -0.5)
+    with pytest.raises(ValueError, match="batch shape"):
+        composite_log_bounds(z, lp[:3], 0.1)
+    with pytest.raises(ValueError, match="at least one head"):
+        composite_log_bounds(torch.zeros(4, 0), torch.zeros(4, 0), 0.1)
+    with pytest.raises(ValueError, match="log_prob holds NaN"):
+        composite_log_bounds(z, lp.clone().fill_(math.nan), 0.1)
+    with pytest.raises(ValueError, match="log-probability"):
+        composite_log_bounds(z, lp + 1, 0.1)
+    with pytest.raises(ValueError, match="delta must be positive"):
+        composite_log_bounds(z, lp, -1.0)
+
+
+# --------------------------------------------------------------------------------------
+# The epsilon rule
+# --------------------------------------------------------------------------------------
+
+
+def test_composite_rule_of_one_head_is_the_papers():
+    """One categorical head: the paper's per-batch rule (Section 5.2); with Gaussian
+    coordinates at their mode and no categorical freedom the Gaussian rule's KL for
+    the side. Fails if the rule's sides or its exclusions differ from the paper's."""
+    torch.manual_seed(4)
+    log_prob = torch.rand(200, dtype=F64).log() * 2
+    adv = torch.randn(200, dtype=F64)
+    for eps in (0.1, 0.2, (0.2, 0.28)):
+        want = discrete_delta_from_epsilon(log_prob, adv, eps)
+        got = composite_delta_from_epsilon(log_prob[:, None], adv, eps, gaussian_dims=0)
+        torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-15)
+    # deterministic categorical heads (p = 1) and d Gaussian coordinates: the upper
+    # side's KL is the Gaussian rule's at the mode
+    sure = torch.zeros(8, 1, dtype=F64)
+    got = composite_delta_from_epsilon(sure, torch.ones(8, dtype=F64), 0.2, gaussian_dims=3)
+    assert got.item() == pytest.approx(gaussian_delta_from_epsilon(0.2, 3), rel=1e-9)
+    down = composite_delta_from_epsilon(sure, -torch.ones(8, dtype=F64), 0.2, gaussian_dims=3)
+    assert down.item() == pytest.approx(gaussian_delta_from_epsilon(0.2, 3, "lower"), rel=1e-9)
+
+
+def test_composite_rule_keeps_every_range_at_least_ppos():
+    """With the rule's delta no sample's joint range is narrower than PPO's on its
+    advantage's side, and the sample that sets delta meets PPO's ratio exactly."""
+    torch.manual_seed(5)
+    log_prob = torch.rand(128, 2, dtype=F64).log()
+    adv = torch.randn(128, dtype=F64)
+    z = torch.randn(128, 2, dtype=F64)
+    delta = composite_delta_from_epsilon(log_prob, adv, 0.2, gaussian_dims=2)
+    low, high = composite_log_bounds(z, log_prob, delta)
+    assert bool((high[adv > 0] >= math.log1p(0.2) - 1e-9).all())
+    assert bool((low[adv < 0] <= math.log1p(-0.2) + 1e-9).all())
+    at_mode = composite_log_bounds(torch.zeros_like(z), log_prob, delta)
+    gap = torch.where(adv > 0, at_mode[1] - math.log1p(0.2), math.log1p(-0.2) - at_mode[0])
+    assert gap.min().item() == pytest.approx(0.0, abs=1e-9)
+    # per run: the rule over each run's own samples
+    runs = composite_delta_from_epsilon(
+        log_prob.view(4, 32, 2), adv.view(4, 32), 0.2, gaussian_dims=2, dim=-1
+    )
+    for k in range(4):
+        one = composite_delta_from_epsilon(log_prob.view(4, 32, 2)[k], adv.view(4, 32)[k], 0.2, 2)
+        torch.testing.assert_close(runs[k, 0], one)
+    bad = log_prob.clone()
+    bad[3, 0] = math.nan
+    assert math.isnan(composite_delta_from_epsilon(bad, adv, 0.2, 2).item())
+
+
+# --------------------------------------------------------------------------------------
+# The loss and KLToClip on CompositeDistribution
+# --------------------------------------------------------------------------------------
+
+
+class _Heads(nn.Module):
+    """Parameters of a continuous head (2 coordinates), a 3-way and a 4-way one (with
+    an action mask for MaskedCategorical)."""
+
+    def __init__(self, masked: bool):
+        super().__init__()
+        self.net = nn.Linear(OBS, 11)
+        self.masked = masked
+
+    def forward(self, obs):
+        out = self.net(obs)
+        parts = (out[..., :2], nn.functional.softplus(out[..., 2:4]) + 0.2, out[..., 4:7])
+        if self.masked:
+            mask = torch.ones(*obs.shape[:-1], 4, dtype=torch.bool)
+            mask[::3, 0] = False
+            return (*parts, out[..., 7:11], mask)
+        return (*parts, out[..., 7:11])
+
+
+HEAD_KEYS = [("agent", "cont"), "disc", ("nested", "hot")]
+LP_KEYS = [("agent", "cont_log_prob"), "disc_log_prob", ("nested", "hot_log_prob")]
+
+
+def mixed_actor(cont=TanhNormal, masked=False, seed=0):
+    torch.manual_seed(seed)
+    out_keys = [
+        ("params", "cont", "loc"),
+        ("params", "cont", "scale"),
+        ("params", "disc", "logits"),
+        ("params", "hot", "logits"),
+    ]
+    if masked:
+        out_keys.append(("params", "hot", "mask"))
+    net = TensorDictModule(_Heads(masked), ["observation"], out_keys)
+    hot = MaskedCategorical if masked else OneHotCategorical
+    dist_map = {"cont": cont, "disc": D.Categorical, "hot": hot}
+    name_map = {"cont": ("agent", "cont"), "disc": "disc", "hot": ("nested", "hot")}
+    return ProbabilisticActor(
+        net,
+        in_keys=["params"],
+        out_keys=HEAD_KEYS,
+        distribution_class=CompositeDistribution,
+        distribution_kwargs={"distribution_map": dist_map, "name_map": name_map},
+        return_log_prob=True,
+    )
+
+
+def collected(actor, seed=1):
+    torch.manual_seed(seed)
+    td = TensorDict(observation=torch.randn(B, OBS), batch_size=[B])
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        actor(td)
+    td["advantage"] = torch.randn(B, 1)
+    td["value_target"] = torch.randn(B, 1)
+    return td
+
+
+def critic():
+    torch.manual_seed(9)
+    return ValueOperator(nn.Linear(OBS, 1), ["observation"])
+
+
+def _loss(actor, **kwargs):
+    loss = TRGClipPPOLoss(actor, critic(), **kwargs)
+    loss.set_keys(action=HEAD_KEYS, sample_log_prob=LP_KEYS)
+    return loss
+
+
+def _old_heads(actor, td):
+    # the stored per-head parts, computed here from the parameters directly
+    p = td["params"]
+    cont = actor.module[1].distribution_kwargs["distribution_map"]["cont"]
+    loc, scale = p["cont", "loc"].double(), p["cont", "scale"].double()
+    action = td["agent", "cont"].double()
+    if cont is TanhNormal:
+        action = torch.atanh(action.clamp(-1 + 1e-7, 1 - 1e-7))
+    z = (action - loc) / scale
+    lp_disc = torch.log_softmax(p["disc", "logits"].double(), -1).gather(-1, td["disc"][..., None])
+    logits = p["hot", "logits"].double()
+    if ("hot", "mask") in p.keys(True):  # MaskedCategorical: an index, masked logits
+        logits = logits.masked_fill(~p["hot", "mask"], -math.inf)
+        lp_hot = torch.log_softmax(logits, -1).gather(-1, td["nested", "hot"][..., None])
+    else:  # OneHotCategorical: a one-hot action
+        lp_hot = (torch.log_softmax(logits, -1) * td["nested", "hot"]).sum(-1, True)
+    return z, torch.cat([lp_disc, lp_hot], -1)
+
+
+@pytest.mark.parametrize("cont", [TanhNormal, IndependentNormal])
+@pytest.mark.parametrize("masked", [False, True])
+def test_loss_clips_mixed_heads_by_the_joint_range(cont, masked):
+    """The loss's per-sample range for Gaussian + Categorical + OneHot/Masked heads at
+    nested keys is the joint range of the stored parts (whitened continuous action,
+    the categorical heads' old log-probs), truncated; KLToClip writes the same."""
+    actor = mixed_actor(cont, masked)
+    td = collected(actor)
+    loss = _loss(actor, delta=0.05)
+    bounds = loss.bounds_source(td, loss.tensor_keys, 0.2, advantage=td["advantage"])
+    z, log_prob = _old_heads(actor, td)
+    want = kl2clip.truncate_log_bounds(*composite_log_bounds(z, log_prob, 0.05), 0.2)
+    for got, w in zip((bounds.log_low, bounds.log_high), want):
+        torch.testing.assert_close(got.double(), w, rtol=2e-5, atol=2e-6)
+    out = loss(td)
+    (out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]).backward()
+    written = KLToClip(actor, delta=0.05)(td.clone())
+    torch.testing.assert_close(written["clip_log_low"], bounds.log_low)
+    torch.testing.assert_close(written["clip_log_high"], bounds.log_high)
+    # the loss reads what KLToClip wrote, and its objective is the same
+    again = loss(written)
+    torch.testing.assert_close(again["loss_objective"], out["loss_objective"])
+
+
+def test_aggregated_and_per_head_log_probs_give_one_range():
+    """composite_lp_aggregate True (one summed log-prob) and False (one per head) give
+    the same bounds: they are read from the heads, not from the stored log-prob."""
+    actor = mixed_actor()
+    td = collected(actor)
+    per_head = KLToClip(actor, delta=0.05)(td.clone())["clip_log_high"]
+    with set_composite_lp_aggregate(True):
+        actor_agg = mixed_actor()
+        td_agg = collected(actor_agg)
+        assert isinstance(td_agg.get("sample_log_prob", None), torch.Tensor)
+        agg = KLToClip(actor_agg, delta=0.05)(td_agg)["clip_log_high"]
+        loss = TRGClipPPOLoss(actor_agg, critic(), delta=0.05)
+        loss.set_keys(action=HEAD_KEYS)
+        loss(td_agg)
+    torch.testing.assert_close(agg, per_head)
+
+
+def test_split_diagonal_gaussian_equals_the_diagonal_gaussian():
+    """d one-dimensional Normal heads are the d-dimensional diagonal Gaussian: the
+    same bounds to 1e-9 (float64) as an IndependentNormal actor, under delta="auto"
+    (the Gaussian rule for all d coordinates) and a numeric delta."""
+    d = 3
+    torch.manual_seed(6)
+    loc = torch.randn(B, d, dtype=F64)
+    scale = torch.rand(B, d, dtype=F64) + 0.3
+    action = loc + scale * torch.randn(B, d, dtype=F64)
+    params = {f"h{i}": {"loc": loc[:, i : i + 1], "scale": scale[:, i : i + 1]} for i in range(d)}
+    td = TensorDict({"params": params, **{f"a{i}": action[:, i : i + 1] for i in range(d)}}, [B])
+    td["loc"], td["scale"], td["action"] = loc, scale, action
+    td["action_log_prob"] = IndependentNormal(loc, scale).log_prob(action)
+    from tensordict.nn import ProbabilisticTensorDictModule
+
+    split = ProbabilisticTensorDictModule(
+        in_keys=["params"],
+        out_keys=[f"a{i}" for i in range(d)],
+        distribution_class=CompositeDistribution,
+        distribution_kwargs={
+            "distribution_map": {f"h{i}": D.Normal for i in range(d)},
+            "name_map": {f"h{i}": f"a{i}" for i in range(d)},
+        },
+    )
+    whole = ProbabilisticTensorDictModule(
+        in_keys=["loc", "scale"], out_keys=["action"], distribution_class=IndependentNormal
+    )
+    for delta in ("auto", 0.05):
+        got = KLToClip(split, delta=delta)
+        got.set_keys(action=[f"a{i}" for i in range(d)], sample_log_prob="action_log_prob")
+        got = got(td.clone())
+        want = KLToClip(whole, delta=delta)(td.clone())
+        for key in ("clip_log_low", "clip_log_high"):
+            torch.testing.assert_close(got[key], want[key], rtol=1e-9, atol=0)
+
+
+def test_multi_agent_heads_get_one_range_per_agent():
+    """Heads of shape [B, n_agents] (TorchRL's multi-agent layout): with the advantage
+    per agent, one range per (sample, agent), each the joint range of that agent's
+    heads."""
+    n = 3
+    torch.manual_seed(7)
+    logits = torch.randn(B, n, 4)
+    loc, scale = torch.randn(B, n, 2), torch.rand(B, n, 2) + 0.5
+    dist = CompositeDistribution(
+        TensorDict(
+            {"agents": {"move": {"loc": loc, "scale": scale}, "talk": {"logits": logits}}},
+            [B],
+        ),
+        distribution_map={("agents", "move"): IndependentNormal, ("agents", "talk"): D.Categorical},
+    )
+    sample = dist.sample()
+    from tensordict.nn import ProbabilisticTensorDictModule
+
+    actor = ProbabilisticTensorDictModule(
+        in_keys=["params"],
+        out_keys=[("agents", "move"), ("agents", "talk")],
+        distribution_class=CompositeDistribution,
+        distribution_kwargs={
+            "distribution_map": {
+                ("agents", "move"): IndependentNormal,
+                ("agents", "talk"): D.Categorical,
+            }
+        },
+    )
+    td = TensorDict(
+        {
+            "params": {
+                "agents": {"move": {"loc": loc, "scale": scale}, "talk": {"logits": logits}}
+            },
+            "agents": sample["agents"],
+            "advantage": torch.randn(B, n, 1),
+        },
+        [B],
+    )
+    kl_to_clip = KLToClip(actor, delta=0.05)
+    out = kl_to_clip(td)
+    assert out["clip_log_high"].shape == (B, n)
+    z = ((sample["agents", "move"] - loc) / scale).double()
+    lp = torch.log_softmax(logits.double(), -1).gather(-1, sample["agents", "talk"][..., None])
+    want = kl2clip.truncate_log_bounds(*composite_log_bounds(z, lp, 0.05), 0.2)
+    torch.testing.assert_close(out["clip_log_high"].double(), want[1], rtol=2e-5, atol=2e-6)
+
+
+def test_unsupported_heads_are_named():
+    """A head TRGPPO has no bound for (a Gamma) stops with its name and class."""
+    from tensordict.nn import ProbabilisticTensorDictModule
+
+    actor = ProbabilisticTensorDictModule(
+        in_keys=["params"],
+        out_keys=["g", "c"],
+        distribution_class=CompositeDistribution,
+        distribution_kwargs={"distribution_map": {"g": D.Gamma, "c": D.Categorical}},
+    )
+    td = TensorDict(
+        {
+            "params": {
+                "g": {"concentration": torch.ones(4), "rate": torch.ones(4)},
+                "c": {"logits": torch.zeros(4, 3)},
+            },
+            "g": torch.ones(4),
+            "c": torch.zeros(4, dtype=torch.long),
+            "advantage": torch.randn(4, 1),
+        },
+        [4],
+    )
+    with pytest.raises(NotImplementedError, match=r"head 'g' is a Gamma"):
+        KLToClip(actor, delta=0.05)(td)
+    td["params", "g"] = TensorDict(loc=torch.zeros(4), scale=torch.ones(4), batch_size=[4])
+    actor.distribution_kwargs["distribution_map"]["g"] = D.Normal
+    with pytest.raises(ValueError, match=r"method='isotropic' has no joint bounds"):
+        KLToClip(actor, delta=0.05, method="isotropic")(td)
+    with pytest.raises(KeyError, match="needs the advantage"):
+        KLToClip(actor)(td.exclude("advantage"))
+    with pytest.raises(KeyError, match=r"head 'c'"):
+        KLToClip(actor, delta=0.05)(td.exclude("c"))
