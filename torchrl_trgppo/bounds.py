@@ -65,6 +65,7 @@ __all__ = [
     "bound_statistics",
     "check_seed_dims",
     "check_trgppo_settings",
+    "composite_batch_shape",
     "composite_heads",
     "composite_trgppo_log_bounds",
     "default_truncate",

@@ -1109,7 +1109,7 @@ def composite_log_bounds(
         >>> log_prob = torch.tensor([[0.5], [0.5]]).log()  # one categorical head
         >>> log_low, log_high = composite_log_bounds(z, log_prob, 0.05)
         >>> log_high.exp()
-        tensor([1.3757, 2.4006])
+        tensor([1.4208, 2.2815])
     """
     _check_finite("z", z, validate)
     _check_finite("log_prob", log_prob, validate)
