@@ -63,6 +63,7 @@ __all__ = [
     "StoredGaussian",
     "anneal_log_bounds",
     "bound_statistics",
+    "check_advantage",
     "check_seed_dims",
     "check_trgppo_settings",
     "composite_batch_shape",
@@ -526,6 +527,8 @@ def trgppo_log_bounds(
         ``(log_low, log_high)`` of shape ``B``.
     """
     clip_epsilon = host_epsilon(clip_epsilon)
+    if validate and isinstance(delta, str) and is_discrete(dist):
+        check_advantage(advantage)
     if not is_discrete(dist):
         loc, scale, squash = gaussian_parts(dist)
         limits = None if squash is None else squash_limits(squash.low, squash.high, loc.device)
@@ -583,7 +586,7 @@ def gaussian_sample_log_bounds(
     With ``validate`` one host synchronisation checks ``z`` and ``log_prob`` together:
     the Gaussian bounds never read the log-prob, but a NaN there is a broken batch.
     """
-    if validate:
+    if validate and z.device.type != "meta":  # meta tensors have no values to check
         _check_finite_batch(z, log_prob)
     tensor_delta = isinstance(delta, torch.Tensor)
     if (
@@ -608,6 +611,24 @@ def gaussian_sample_log_bounds(
     _check_bounds_shape(log_low.shape, log_prob.shape)
     log_low, log_high = log_low.to(log_prob.dtype), log_high.to(log_prob.dtype)
     return _finish(log_low, log_high, clip_epsilon, truncate, anneal_factor)
+
+
+def check_advantage(advantage) -> None:
+    """The advantage a per-batch epsilon rule reads: floating-point and finite (one host
+    read; the meta device is skipped), named as such rather than as the delta it
+    becomes."""
+    if advantage is None:
+        return
+    if not isinstance(advantage, torch.Tensor) or not advantage.is_floating_point():
+        raise ValueError(
+            f"the advantage must be a floating-point tensor, got "
+            f"{getattr(advantage, 'dtype', type(advantage).__name__)}."
+        )
+    if advantage.device.type != "meta" and not bool(torch.isfinite(advantage).all()):
+        raise ValueError(
+            "the advantage holds NaN or inf: delta='auto' reads it (the per-batch rule); "
+            "check the value estimator's inputs (rewards, values)."
+        )
 
 
 def _check_bounds_shape(bounds_shape, log_prob_shape) -> None:
@@ -753,6 +774,8 @@ def composite_trgppo_log_bounds(
             anneal_factor,
         )  # fmt: skip
     auto = isinstance(delta, str)
+    if auto and validate and advantage is not None:
+        check_advantage(advantage)
     if auto and advantage is None:
         raise KeyError(
             "delta='auto' for a composite policy with categorical heads uses the "
@@ -951,16 +974,41 @@ class BoundsSource:
                 f"{tuple(log_low.shape)}/{tuple(log_high.shape)}, but the log-prob has shape "
                 f"{tuple(batch_shape)}; they must match (one bound per sample)."
             )
-        if self.settings.validate and not bool(torch.isfinite(log_low + log_high).all()):
-            raise ValueError(
-                f"the TRGPPO bounds at {low_key!r}/{high_key!r} hold NaN: whatever wrote "
-                f"them (KLToClip with validate=False?) was given a broken batch."
-            )
+        if self.settings.validate and log_low.device.type != "meta":
+            self._check_stored(tensordict, keys, present, log_low, log_high)
         log_low, log_high = log_low.detach(), log_high.detach()
         if not self.settings.truncate:
             return log_low, log_high
         # idempotent for bounds KLToClip truncated with the same epsilon
         return truncate_log_bounds(log_low, log_high, eps)
+
+    def _check_stored(self, tensordict, keys, present, log_low, log_high) -> None:
+        # one host read: the bounds finite and on their sides of 0 (l <= 1 <= u), and
+        # the stored log-prob the loss's ratio is taken against finite too
+        low_key, high_key = keys.log_low, keys.log_high
+        ok = torch.isfinite(log_low + log_high) & (log_low <= 0) & (log_high >= 0)
+        key = keys.sample_log_prob
+        log_prob = None
+        if not isinstance(key, list) and key in present:
+            log_prob = tensordict.get(key)
+        if isinstance(log_prob, torch.Tensor) and log_prob.shape == log_low.shape:
+            ok = ok & torch.isfinite(log_prob)
+        if bool(ok.all()):
+            return
+        if not bool(torch.isfinite(log_low + log_high).all()):
+            raise ValueError(
+                f"the TRGPPO bounds at {low_key!r}/{high_key!r} hold NaN: whatever wrote "
+                f"them (KLToClip with validate=False?) was given a broken batch."
+            )
+        if not bool(((log_low <= 0) & (log_high >= 0)).all()):
+            raise ValueError(
+                f"the TRGPPO bounds at {low_key!r}/{high_key!r} are out of order: every "
+                f"sample needs log_low <= 0 <= log_high (l <= 1 <= u); they are not the "
+                f"bounds KLToClip writes."
+            )
+        raise ValueError(
+            f"log_prob (the stored sample log-probability at {key!r}) holds NaN or inf."
+        )
 
     def _batch_shape(self, tensordict, keys, present, advantage) -> torch.Size:
         # one bound per log-prob; a composite policy's per-head log-probs (a list of

@@ -109,12 +109,18 @@ def _compute_dtype(device: torch.device) -> torch.dtype:
 
 
 def _check_delta(delta, like: torch.Tensor, validate: bool) -> torch.Tensor:
+    if isinstance(delta, bool):  # a flag where a radius belongs, not the number 1
+        raise ValueError(f"delta must be a positive float or tensor, got {delta!r}.")
     if isinstance(delta, torch.Tensor):
         if delta.is_floating_point() or delta.dtype in (torch.int32, torch.int64):
             delta_t = delta.to(device=like.device, dtype=like.dtype)
         else:
             raise ValueError(f"delta must be a real tensor, got dtype {delta.dtype}.")
-        if validate and not bool(torch.isfinite(delta_t).all() & (delta_t >= 0).all()):
+        if (
+            validate
+            and delta_t.device.type != "meta"
+            and not bool(torch.isfinite(delta_t).all() & (delta_t >= 0).all())
+        ):
             raise ValueError(
                 "delta must be non-negative and finite everywhere; got a tensor with "
                 "negative or non-finite entries."
@@ -159,7 +165,8 @@ def _check_finite(name: str, x: torch.Tensor, validate: bool) -> None:
         raise ValueError(f"{name} must be a torch.Tensor, got {type(x).__name__}.")
     if not x.is_floating_point():
         raise ValueError(f"{name} must be a floating-point tensor, got dtype {x.dtype}.")
-    if validate and x.numel() and not bool(torch.isfinite(x).all()):
+    # the meta device has shapes, not values: the value checks skip it
+    if validate and x.numel() and x.device.type != "meta" and not bool(torch.isfinite(x).all()):
         raise ValueError(f"{name} holds NaN or infinite entries.")
 
 
@@ -188,13 +195,24 @@ def bernoulli_kl(log_p: torch.Tensor, log_q: torch.Tensor) -> torch.Tensor:
         >>> round(kl.item(), 6)
         0.020411
     """
+    # numbers as float64 tensors; computed in float64 (float16 would round a KL of 1e-6
+    # to 0) and returned in the inputs' dtype
+    log_p, log_q = (
+        x if isinstance(x, torch.Tensor) else torch.as_tensor(x, dtype=torch.float64)
+        for x in (log_p, log_q)
+    )
+    out_dtype = torch.promote_types(log_p.dtype, log_q.dtype)
+    if not out_dtype.is_floating_point:
+        raise ValueError(f"bernoulli_kl needs floating-point log-probabilities, got {out_dtype}.")
+    dtype = _compute_dtype(log_p.device)
+    log_p, log_q = log_p.to(dtype), log_q.to(dtype)
     p = log_p.exp()
     log1m_p = torch.log(-torch.expm1(log_p))
     log1m_q = torch.log(-torch.expm1(log_q))
     # 0 * log(0/..) terms are 0 by continuity; a NaN stays NaN (never a silent 0)
     first = torch.where(p == 0, torch.zeros_like(p), p * (log_p - log_q))
     second = torch.where(p == 1, torch.zeros_like(p), -torch.expm1(log_p) * (log1m_p - log1m_q))
-    return first + second
+    return (first + second).to(out_dtype)
 
 
 def _bernoulli_lower_root(
@@ -269,7 +287,12 @@ def discrete_log_bounds(
         tensor([1.0549, 1.7038])
     """
     _check_finite("log_prob", log_prob, validate)
-    if validate and log_prob.numel() and bool((log_prob > _LOG_PROB_TOL).any()):
+    if (
+        validate
+        and log_prob.numel()
+        and log_prob.device.type != "meta"
+        and bool((log_prob > _LOG_PROB_TOL).any())
+    ):
         raise ValueError(
             f"log_prob must be a log-probability (<= 0); got a maximum of "
             f"{log_prob.max().item():.3g}."
@@ -348,7 +371,13 @@ def discrete_delta_from_epsilon(
             f"advantage must have one entry per log_prob; got {advantage.numel()} and "
             f"{log_prob.numel()}."
         )
+    if not advantage.is_floating_point():
+        raise ValueError(f"advantage must be a floating-point tensor, got dtype {advantage.dtype}.")
     dtype = _compute_dtype(log_prob.device)
+    if log_prob.numel() == 0:  # an empty batch: no sample to match, delta 0
+        shape = () if dim is None else (*log_prob.shape[:dim % log_prob.ndim], 1,
+                                        *log_prob.shape[dim % log_prob.ndim + 1 :])  # fmt: skip
+        return log_prob.new_zeros(shape)
     if dim is None:
         lp = log_prob.reshape(-1).to(dtype).clamp(max=0.0)
         adv = advantage.reshape(-1).to(device=lp.device)
@@ -1395,6 +1424,12 @@ def truncate_log_bounds(
         tensor([1.2000, 1.6487])
     """
     check_clip_epsilon(clip_epsilon)
+    for name, bound in (("log_low", log_low), ("log_high", log_high)):
+        if not isinstance(bound, torch.Tensor) or not bound.is_floating_point():
+            raise ValueError(
+                f"{name} must be a floating-point tensor, got "
+                f"{getattr(bound, 'dtype', type(bound).__name__)}."
+            )
     if log_low.shape != log_high.shape:
         raise ValueError(
             f"log_low and log_high must have one shape, got {tuple(log_low.shape)} and "

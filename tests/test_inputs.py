@@ -1,0 +1,102 @@
+"""Bad inputs to the library stop by name (or work): each case named in the issue on
+silently wrong results, at the layer that receives it."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from test_loss import batch, categorical_actor, critic, gaussian_actor
+
+from torchrl_trgppo import (
+    KLToClip,
+    TRGClipPPOLoss,
+    bernoulli_kl,
+    discrete_delta_from_epsilon,
+    discrete_log_bounds,
+    gaussian_log_bounds,
+    truncate_log_bounds,
+)
+
+
+def test_a_flag_is_not_a_radius():
+    """delta=True is refused by the math as by the loss, not taken as 1.0."""
+    with pytest.raises(ValueError, match="delta must be a positive float or tensor, got True"):
+        gaussian_log_bounds(torch.zeros(3, 2), True)
+    with pytest.raises(ValueError, match="delta must be a positive float or tensor, got True"):
+        discrete_log_bounds(torch.full((3,), -0.5), True)
+
+
+def test_integer_bounds_are_refused():
+    """Integer tensors in truncate_log_bounds stop by name instead of giving (0, 0)."""
+    with pytest.raises(ValueError, match="log_low must be a floating-point tensor"):
+        truncate_log_bounds(torch.zeros(3, dtype=torch.long), torch.zeros(3), 0.2)
+    with pytest.raises(ValueError, match="log_high must be a floating-point tensor"):
+        truncate_log_bounds(torch.zeros(3), torch.ones(3, dtype=torch.int32), 0.2)
+
+
+def test_bernoulli_kl_takes_numbers_and_half_precision():
+    """Python floats work; float16 inputs keep a KL of 2e-6 (computed in float64)."""
+    log_p, log_q = math.log(0.5), math.log(0.502)
+    want = 0.5 * math.log(0.5 / 0.502) + 0.5 * math.log(0.5 / 0.498)
+    assert bernoulli_kl(log_p, log_q).item() == pytest.approx(want, rel=1e-12)
+    lp16, lq16 = torch.tensor([log_p, log_q], dtype=torch.float16)
+    half = bernoulli_kl(lp16, lq16)
+    assert half.dtype == torch.float16
+    # the KL of the inputs as float16 holds them, not 0
+    want16 = bernoulli_kl(lp16.double(), lq16.double()).item()
+    assert want16 > 1e-6 and half.item() == pytest.approx(want16, rel=1e-2)  # fp16 subnormal
+
+
+def test_empty_batches_give_empty_bounds():
+    """An empty categorical batch with delta="auto" gives delta 0 and empty bounds."""
+    empty = torch.zeros(0)
+    assert discrete_delta_from_epsilon(empty, empty, 0.2).item() == 0.0
+    low, high = discrete_log_bounds(empty, 0.05)
+    assert low.shape == high.shape == (0,)
+    actor = categorical_actor()
+    td = batch(actor)[:0]
+    out = KLToClip(actor)(td)
+    assert out["clip_log_low"].shape == (0,)
+
+
+def test_a_nan_advantage_is_named_as_the_advantage():
+    """delta="auto" on a categorical policy reads the advantage: a NaN there is named,
+    not blamed on delta."""
+    actor = categorical_actor()
+    td = batch(actor)
+    td["advantage"][3] = math.nan
+    with pytest.raises(ValueError, match="the advantage holds NaN"):
+        KLToClip(actor)(td)
+    td["advantage"] = td["advantage"].long()
+    with pytest.raises(ValueError, match="advantage must be a floating-point tensor"):
+        KLToClip(actor)(td)
+
+
+@pytest.mark.parametrize("kind", ["gaussian", "categorical"])
+def test_stored_bounds_are_checked_with_their_log_prob(kind):
+    """With validate=True the loss refuses stored bounds out of order (low > 0 or
+    high < 0) and a NaN stored log-prob beside them; validate=False reads them."""
+    actor = gaussian_actor() if kind == "gaussian" else categorical_actor()
+    td = KLToClip(actor, delta=0.05)(batch(actor))
+    loss = TRGClipPPOLoss(actor, critic(), delta=0.05)
+    swapped = td.clone()
+    swapped["clip_log_low"], swapped["clip_log_high"] = td["clip_log_high"], td["clip_log_low"]
+    with pytest.raises(ValueError, match="out of order"):
+        loss(swapped)
+    broken = td.clone()
+    broken["action_log_prob"][5] = math.nan
+    with pytest.raises(ValueError, match=r"log_prob \(the stored sample log-probability"):
+        loss(broken)
+    TRGClipPPOLoss(actor, critic(), delta=0.05, validate=False)(swapped)
+
+
+def test_validate_works_on_the_meta_device():
+    """validate=True skips the value checks on the meta device (shapes only) instead of
+    failing on a tensor with no values."""
+    z = torch.zeros(4, 3, device="meta")
+    low, high = gaussian_log_bounds(z, 0.05)
+    assert low.device.type == "meta" and low.shape == (4,)
+    low, high = discrete_log_bounds(torch.zeros(4, device="meta"), 0.05)
+    assert high.shape == (4,)
