@@ -492,3 +492,84 @@ def test_unsupported_heads_are_named():
         KLToClip(actor)(td.exclude("advantage"))
     with pytest.raises(KeyError, match=r"head 'c'"):
         KLToClip(actor, delta=0.05)(td.exclude("c"))
+
+
+def test_one_head_composite_is_the_single_head_actor():
+    """TorchRL's one-head composite (a TanhNormal at ("action", "action1"), parameters
+    under "params") gets exactly the bounds of the same TanhNormal as a plain actor."""
+    from tensordict.nn import ProbabilisticTensorDictModule
+
+    torch.manual_seed(8)
+    loc, scale = torch.randn(B, 3), torch.rand(B, 3) + 0.2
+    action = TanhNormal(loc, scale).sample()
+    td = TensorDict(
+        {
+            "params": {"action1": {"loc": loc, "scale": scale}},
+            "action": {"action1": action},
+            "loc": loc,
+            "scale": scale,
+            "flat_action": action,
+            "action_log_prob": TanhNormal(loc, scale).log_prob(action),
+        },
+        [B],
+    )
+    composite = ProbabilisticTensorDictModule(
+        in_keys=["params"],
+        out_keys=[("action", "action1")],
+        distribution_class=CompositeDistribution,
+        distribution_kwargs={
+            "distribution_map": {"action1": TanhNormal},
+            "name_map": {"action1": ("action", "action1")},
+        },
+    )
+    single = ProbabilisticTensorDictModule(
+        in_keys=["loc", "scale"], out_keys=["flat_action"], distribution_class=TanhNormal
+    )
+    for delta in ("auto", 0.02):
+        got = KLToClip(composite, delta=delta)
+        got.set_keys(action=("action", "action1"), sample_log_prob="action_log_prob")
+        got = got(td.clone())
+        want = KLToClip(single, delta=delta)
+        want.set_keys(action="flat_action", sample_log_prob="action_log_prob")
+        want = want(td.clone())
+        for key in ("clip_log_low", "clip_log_high"):
+            assert torch.equal(got[key], want[key])
+
+
+def test_one_categorical_head_composite_is_the_categorical_actor():
+    """A composite of one Categorical head gets exactly the plain Categorical actor's
+    bounds, under the paper's per-batch rule and a numeric delta."""
+    from tensordict.nn import ProbabilisticTensorDictModule
+
+    torch.manual_seed(10)
+    logits = torch.randn(B, 5)
+    action = D.Categorical(logits=logits).sample()
+    td = TensorDict(
+        {
+            "params": {"c": {"logits": logits}},
+            "c": action,
+            "logits": logits,
+            "action": action,
+            "action_log_prob": D.Categorical(logits=logits).log_prob(action),
+            "advantage": torch.randn(B, 1),
+        },
+        [B],
+    )
+    composite = ProbabilisticTensorDictModule(
+        in_keys=["params"],
+        out_keys=["c"],
+        distribution_class=CompositeDistribution,
+        distribution_kwargs={"distribution_map": {"c": D.Categorical}},
+    )
+    single = ProbabilisticTensorDictModule(
+        in_keys=["logits"], out_keys=["action"], distribution_class=D.Categorical
+    )
+    for delta in ("auto", 0.02):
+        got = KLToClip(composite, delta=delta)
+        got.set_keys(action="c", sample_log_prob="action_log_prob")
+        got = got(td.clone())
+        want = KLToClip(single, delta=delta)
+        want.set_keys(action="action", sample_log_prob="action_log_prob")
+        want = want(td.clone())
+        for key in ("clip_log_low", "clip_log_high"):
+            assert torch.equal(got[key], want[key])

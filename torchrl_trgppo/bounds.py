@@ -699,7 +699,7 @@ def composite_heads(
 
     Returns:
         ``(z, log_prob)``: ``[*batch_shape, D]`` and ``[*batch_shape, M]``, the Gaussian
-        coordinates and the categorical heads, either possibly empty.
+        coordinates and the categorical heads, either possibly empty, in float64.
 
     Raises:
         KeyError: a head's action is not in ``tensordict``.
@@ -718,7 +718,7 @@ def composite_heads(
             log_probs.append(head.log_prob(action).reshape(*batch_shape, -1))
             continue
         try:
-            z = whiten_action(head, action)
+            loc, scale, squash = gaussian_parts(head)
         except NotImplementedError:
             raise NotImplementedError(
                 f"TRGPPO bounds are implemented for composite policies whose heads are "
@@ -726,13 +726,26 @@ def composite_heads(
                 f"or MaskedCategorical; head {name!r} is a {type(head).__name__}. Use "
                 f"ClipPPOLoss for this policy, or give that head one of those classes."
             ) from None
-        zs.append(z.reshape(*batch_shape, -1))
+        limits = None if squash is None else squash_limits(squash.low, squash.high, loc.device)
+        # float64, as the single-head path whitens: the bounds are solved in it
+        zs.append(whiten(action, loc, scale, squash is not None, limits).reshape(*batch_shape, -1))
     like = (zs or log_probs)[0]
-    dtype = functools.reduce(torch.promote_types, [t.dtype for t in zs + log_probs])
-    empty = like.new_zeros((*batch_shape, 0), dtype=dtype)
-    z = torch.cat(zs, -1).to(dtype) if zs else empty
-    log_prob = torch.cat(log_probs, -1).to(dtype) if log_probs else empty
+    empty = like.new_zeros((*batch_shape, 0), dtype=torch.float64)
+    z = torch.cat(zs, -1) if zs else empty
+    log_prob = torch.cat(log_probs, -1).to(torch.float64) if log_probs else empty
     return z, log_prob
+
+
+def _heads_dtype(dist: CompositeDistribution) -> torch.dtype:
+    # the bounds' dtype: the heads' parameters', as a single head's bounds take its
+    # log-prob's
+    dtypes = []
+    for head in dist.dists.values():
+        if is_discrete(head):
+            dtypes.append(head.logits.dtype)
+        else:
+            dtypes.append(gaussian_parts(head)[0].dtype)
+    return functools.reduce(torch.promote_types, dtypes)
 
 
 def composite_trgppo_log_bounds(
@@ -766,9 +779,10 @@ def composite_trgppo_log_bounds(
     """
     batch_shape = composite_batch_shape(dist, advantage)
     z, log_prob = composite_heads(dist, tensordict, batch_shape)
+    dtype = _heads_dtype(dist)
     d, m = z.shape[-1], log_prob.shape[-1]
     if m == 0:  # one diagonal Gaussian of every head's coordinates
-        shape_of = z.new_zeros(batch_shape)  # the shape and dtype the bounds take
+        shape_of = z.new_zeros(batch_shape, dtype=dtype)  # the bounds' shape and dtype
         return _gaussian_bounds(
             z, shape_of, delta, clip_epsilon, method, delta_side, validate, truncate,
             anneal_factor,
@@ -782,10 +796,12 @@ def composite_trgppo_log_bounds(
             "per-batch rule, which needs the advantage: run the value estimator (GAE) "
             "first, or set a numeric delta."
         )
-    if d == 0 and m == 1:  # one categorical head: that head's bound
+    if d == 0 and m == 1:  # one categorical head: that head's bound, in its dtype
+        log_prob = log_prob.to(dtype)
         if auto:
-            delta = _per_run(discrete_delta_from_epsilon, log_prob, advantage, clip_epsilon,
-                             seed_dims)  # fmt: skip
+            delta = _per_run(
+                discrete_delta_from_epsilon, log_prob, advantage, clip_epsilon, seed_dims
+            )
         log_low, log_high = discrete_log_bounds(log_prob[..., 0], delta, validate=validate)
         return _finish(log_low, log_high, clip_epsilon, truncate, anneal_factor)
     if method != "exact":
@@ -797,6 +813,7 @@ def composite_trgppo_log_bounds(
         rule = functools.partial(composite_delta_from_epsilon, gaussian_dims=d)
         delta = _per_run(rule, log_prob, advantage, clip_epsilon, seed_dims, heads=True)
     log_low, log_high = composite_log_bounds(z, log_prob, delta, validate=validate)
+    log_low, log_high = log_low.to(dtype), log_high.to(dtype)
     return _finish(log_low, log_high, clip_epsilon, truncate, anneal_factor)
 
 
