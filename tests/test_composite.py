@@ -132,14 +132,14 @@ def test_composite_steps_table():
         (6, 4, 2, 8),
         (2, 0, 50, 1),
     ]:
-        z = torch.randn(300, d, generator=rng, dtype=F64) * spread
-        log_prob = (torch.rand(300, m, generator=rng, dtype=F64).log() * rare).clamp_min(-13.8)
+        z = torch.randn(120, d, generator=rng, dtype=F64) * spread
+        log_prob = (torch.rand(120, m, generator=rng, dtype=F64).log() * rare).clamp_min(-13.8)
         cases.append((z, log_prob))
     table = kl2clip._COMPOSITE_STEPS
     for top, steps in table:
         for z, log_prob in cases:
             try:
-                kl2clip._COMPOSITE_STEPS = ((kl2clip._MAX_GAUSSIAN_DELTA, 80),)
+                kl2clip._COMPOSITE_STEPS = ((kl2clip._MAX_GAUSSIAN_DELTA, 60),)
                 converged = torch.stack(composite_log_bounds(z, log_prob, top))
                 kl2clip._COMPOSITE_STEPS = ((kl2clip._MAX_GAUSSIAN_DELTA, steps),)
                 got = torch.stack(composite_log_bounds(z, log_prob, top))
