@@ -1,3 +1,6 @@
+defaults:
+  - bandit_schema    # experiments/schema.py: every setting's type
+  - _self_
 # The paper's bandit experiments (Section 6.1). The paper does not say how each iteration
 # optimises the surrogate; this is our main setting, and `map` measures how much the
 # trap rates depend on it. The advantage is the raw reward (no baseline), as in the

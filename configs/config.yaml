@@ -4,11 +4,13 @@
 # tanh MLPs, observation normalisation, 1M frames. Where the paper is silent we follow
 # Baselines, as noted on each line.
 defaults:
+  - train_schema     # experiments/schema.py: every setting's type; unknown keys refused
   - _self_
   - protocol: modern   # or paper: the authors' released training protocol
   - env: hopper
   - algo: trgppo
   - logger: csv
+  - override hydra/job_logging: stdout  # no log file in the run folder (the app prints)
 
 seed: 0
 num_seeds: 1            # train seeds seed..seed+num_seeds-1 in this process, stacked (MLP policies)
@@ -50,6 +52,9 @@ eval:
   episodes: 1
 
 hydra:
+  # the app writes .hydra/ itself once the settings and the run folder are accepted
+  # (cli.write_hydra_record), so a refused resume leaves the run's record as it was
+  output_subdir: null
   run:
     dir: runs/${protocol.name}/${env.name}/${algo.name}/${seed_dir:${seed},${num_seeds}}
   sweep:

@@ -100,3 +100,58 @@ def test_validate_works_on_the_meta_device():
     assert low.device.type == "meta" and low.shape == (4,)
     low, high = discrete_log_bounds(torch.zeros(4, device="meta"), 0.05)
     assert high.shape == (4,)
+
+
+def test_anneal_factor_is_checked_where_it_is_applied():
+    """NaN, negative and above-1 factors stop by name (settings and the public function)."""
+    from torchrl_trgppo.bounds import anneal_log_bounds
+
+    low, high = torch.full((3,), -0.3), torch.full((3,), 0.3)
+    for bad in (math.nan, -1.0, 5.0, 0.0, True):
+        with pytest.raises(ValueError, match="anneal_factor must"):
+            anneal_log_bounds(low, high, bad)
+        with pytest.raises(ValueError, match="anneal_factor must"):
+            KLToClip(gaussian_actor(), anneal_factor=bad)
+    a_low, a_high = anneal_log_bounds(low, high, 0.5)
+    torch.testing.assert_close(a_high, torch.log1p(torch.expm1(high) * 0.5))
+    torch.testing.assert_close(a_low, torch.log1p(torch.expm1(low) * 0.5))
+
+
+@pytest.mark.parametrize("case", ["negative scale", "action outside the support"])
+def test_a_gaussian_the_bounds_cannot_read_is_refused(case):
+    """A scale <= 0 (the bounds of |scale|) and a TanhNormal action outside (-1, 1) (taken
+    as saturated, u = e^27.8) stop under validate=True, in the loss and in KLToClip."""
+    actor = gaussian_actor()
+    td = batch(actor)
+    if case == "negative scale":
+        td["scale"] = -td["scale"]
+    else:
+        td["action"][0, 0] = 3.0
+    for module in (KLToClip(actor), TRGClipPPOLoss(actor, critic())):
+        with pytest.raises(ValueError, match=r"a scale <= 0, or an action outside a TanhNormal"):
+            module(td.clone())
+    # validate=False takes the action at the bound, as the docstring says
+    out = KLToClip(actor, validate=False)(td.clone())
+    assert torch.isfinite(out["clip_log_high"]).all()
+
+
+def test_an_action_on_the_support_bound_is_taken():
+    """Actions exactly at +-1 (a saturated TanhNormal sample) pass validate."""
+    actor = gaussian_actor()
+    td = batch(actor)
+    td["action"][0] = 1.0
+    td["action"][1] = -1.0
+    out = KLToClip(actor)(td)
+    assert torch.isfinite(out["clip_log_high"]).all() and torch.isfinite(out["clip_log_low"]).all()
+
+
+def test_a_missing_advantage_is_a_key_error_naming_it():
+    """Without an advantage or the value estimator's inputs the loss names both (ClipPPOLoss
+    raises AttributeError on None there); KLToClip's categorical rule names the advantage."""
+    actor = gaussian_actor()
+    td = batch(actor).exclude("advantage")
+    with pytest.raises(KeyError, match=r"needs the advantage at 'advantage'.*\('next', 'reward'\)"):
+        TRGClipPPOLoss(actor, critic())(td)
+    cat = categorical_actor()
+    with pytest.raises(KeyError, match="advantage"):
+        KLToClip(cat)(batch(cat).exclude("advantage"))

@@ -11,8 +11,11 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from torchrl_trgppo.experiments import report
+from torchrl_trgppo.experiments.cli import register_configs
 from torchrl_trgppo.experiments.config import CONFIG_DIR
 from torchrl_trgppo.experiments.trainer import Trainer
+
+register_configs()  # configs/' schema in Hydra's ConfigStore, as the app has it
 
 
 def test_avg_return_last40_and_threshold():

@@ -14,8 +14,11 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
+from torchrl_trgppo.experiments.cli import register_configs
 from torchrl_trgppo.experiments.config import CONFIG_DIR
 from torchrl_trgppo.experiments.trainer import Trainer
+
+register_configs()  # configs/' schema in Hydra's ConfigStore, as the app has it
 
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "mujoco"
 TIMING = {"fps", "time_s", "collect_s", "prepare_s", "update_s"}

@@ -17,9 +17,12 @@ from hydra import compose, initialize_config_dir
 from tensordict import TensorDict
 
 from torchrl_trgppo import KLToClip, TRGClipPPOLoss
+from torchrl_trgppo.experiments.cli import register_configs
 from torchrl_trgppo.experiments.config import CONFIG_DIR
 from torchrl_trgppo.experiments.models import build_actor_critic, build_seed_actor_critic
 from torchrl_trgppo.experiments.trainer import ConfigError, Trainer, clip_grad_norm_per_seed_
+
+register_configs()  # configs/' schema in Hydra's ConfigStore, as the app has it
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["ppo.frames_per_batch=256", "ppo.minibatch_size=64", "ppo.epochs=2", "progress=false",

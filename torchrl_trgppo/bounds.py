@@ -154,21 +154,31 @@ def squash_limits(low, high, device=None):
     return (high + low) / 2, (high - low) / 2
 
 
-def whiten(action, loc, scale, squash: bool = False, limits=None) -> torch.Tensor:
+def whiten(
+    action, loc, scale, squash: bool = False, limits=None, validate: bool = False
+) -> torch.Tensor:
     """``z = (x - loc) / scale`` in float64, with ``x = atanh((action - mid) / half)``
     when the policy squashes (``limits = (mid, half)`` from :func:`squash_limits`, None
     for the squash to (-1, 1)) and ``x = action`` when it does not.
 
-    The common core of :func:`whiten_action` and of the loss's path that reads the
+    An action outside the squash's ``[low, high]`` is taken at the bound (saturated);
+    with ``validate`` such an action, and a ``scale`` that is not positive, give NaN
+    instead, which the bounds' one finiteness check then refuses by name (no host read
+    here). The common core of :func:`whiten_action` and of the loss's path that reads the
     stored ``loc``/``scale`` without building the distribution.
     """
     x = action.to(torch.float64)
     if limits is not None:
         x = (x - limits[0]) / limits[1]
+    scale = scale.to(torch.float64)
+    ok = scale > 0 if validate else None
     if squash:
         limit = 1 - torch.finfo(action.dtype).eps
+        if validate:  # inside [-1, 1] up to the mapping's rounding
+            ok = ok & (x.abs() <= 1 + 4 * torch.finfo(action.dtype).eps)
         x = torch.atanh(x.clamp(-limit, limit))
-    return (x - loc.to(torch.float64)) / scale.to(torch.float64)
+    z = (x - loc.to(torch.float64)) / scale
+    return z if ok is None else torch.where(ok, z, math.nan)
 
 
 def prob_module(actor) -> ProbabilisticTensorDictModule:
@@ -337,7 +347,14 @@ def anneal_log_bounds(
 
     ``u <- 1 + (u - 1) f`` and ``l <- 1 - (1 - l) f`` with ``f`` the remaining share of
     training (``ppo2.py:499-500`` of the authors' code), in log space.
+
+    Raises:
+        ValueError: ``factor`` not a number in (0, 1] (NaN would give NaN bounds, a
+            negative factor an inverted range, one above 1 a range wider than TRGPPO's).
     """
+    ok = isinstance(factor, (int, float)) and not isinstance(factor, bool)
+    if not (ok and 0 < factor <= 1):
+        raise ValueError(f"anneal_factor must be a number in (0, 1], got {factor!r}.")
     if factor == 1.0:
         return log_low, log_high
     return torch.log1p(torch.expm1(log_low) * factor), torch.log1p(torch.expm1(log_high) * factor)
@@ -532,7 +549,7 @@ def trgppo_log_bounds(
     if not is_discrete(dist):
         loc, scale, squash = gaussian_parts(dist)
         limits = None if squash is None else squash_limits(squash.low, squash.high, loc.device)
-        z = whiten(action, loc, scale, squash is not None, limits)
+        z = whiten(action, loc, scale, squash is not None, limits, validate)
         return _gaussian_bounds(
             z, log_prob, delta, clip_epsilon, method, delta_side, validate, truncate, anneal_factor
         )
@@ -650,7 +667,9 @@ def _check_finite_batch(z: torch.Tensor, log_prob: torch.Tensor) -> None:
     if not math.isfinite(float(total)):
         bad_z = not bool(torch.isfinite(z).all())
         raise ValueError(
-            "the whitened action (stored action, loc or scale) holds NaN or inf."
+            "the whitened action z = (x - loc) / scale holds NaN or inf: a NaN or inf in "
+            "the stored action, loc or scale, a scale <= 0, or an action outside a "
+            "TanhNormal's [low, high] (validate=False takes such an action at the bound)."
             if bad_z
             else "log_prob (the stored sample log-probability) holds NaN or inf."
         )
@@ -686,7 +705,10 @@ def composite_batch_shape(dist: CompositeDistribution, advantage=None) -> torch.
 
 
 def composite_heads(
-    dist: CompositeDistribution, tensordict: TensorDictBase, batch_shape: torch.Size
+    dist: CompositeDistribution,
+    tensordict: TensorDictBase,
+    batch_shape: torch.Size,
+    validate: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The parts of a composite policy's samples that its TRGPPO bounds read.
 
@@ -695,7 +717,8 @@ def composite_heads(
     (``Categorical``, ``OneHotCategorical``, ``MaskedCategorical``) the old
     log-probability of its taken action, each flattened beyond ``batch_shape`` (the
     extra dimensions, e.g. agents, are further independent coordinates of the joint
-    policy).
+    policy). With ``validate``, a scale that is not positive or a TanhNormal action
+    outside its support gives NaN coordinates (see :func:`whiten`).
 
     Returns:
         ``(z, log_prob)``: ``[*batch_shape, D]`` and ``[*batch_shape, M]``, the Gaussian
@@ -728,7 +751,8 @@ def composite_heads(
             ) from None
         limits = None if squash is None else squash_limits(squash.low, squash.high, loc.device)
         # float64, as the single-head path whitens: the bounds are solved in it
-        zs.append(whiten(action, loc, scale, squash is not None, limits).reshape(*batch_shape, -1))
+        z = whiten(action, loc, scale, squash is not None, limits, validate)
+        zs.append(z.reshape(*batch_shape, -1))
     like = (zs or log_probs)[0]
     empty = like.new_zeros((*batch_shape, 0), dtype=torch.float64)
     z = torch.cat(zs, -1) if zs else empty
@@ -778,7 +802,7 @@ def composite_trgppo_log_bounds(
         ``(log_low, log_high)`` of :func:`composite_batch_shape`.
     """
     batch_shape = composite_batch_shape(dist, advantage)
-    z, log_prob = composite_heads(dist, tensordict, batch_shape)
+    z, log_prob = composite_heads(dist, tensordict, batch_shape, validate)
     dtype = _heads_dtype(dist)
     d, m = z.shape[-1], log_prob.shape[-1]
     if m == 0:  # one diagonal Gaussian of every head's coordinates
@@ -946,7 +970,7 @@ class BoundsSource:
             limits = self.gaussian.limits
             if limits is not None and isinstance(limits[0], torch.Tensor):
                 limits = tuple(t.to(action.device) for t in limits)
-            z = whiten(action, *params, self.gaussian.squash, limits)
+            z = whiten(action, *params, self.gaussian.squash, limits, s.validate)
             log_low, log_high = _gaussian_bounds(
                 z, log_prob, s.delta, eps, s.method, s.delta_side, s.validate,
                 s.truncate, s.anneal_factor,

@@ -54,6 +54,7 @@ __all__ = [
     "gaussian_delta_from_epsilon",
     "gaussian_family_kl",
     "gaussian_log_bounds",
+    "max_gaussian_delta",
     "truncate_log_bounds",
 ]
 
@@ -135,6 +136,22 @@ def _check_delta(delta, like: torch.Tensor, validate: bool) -> torch.Tensor:
     if not (math.isfinite(delta_f) and delta_f > 0):
         raise ValueError(f"delta must be positive and finite, got {delta!r}.")
     return torch.tensor(delta_f, device=like.device, dtype=like.dtype)
+
+
+def max_gaussian_delta(method: str, action_dim: int) -> float:
+    """The largest ``delta`` :func:`gaussian_log_bounds` takes for ``method`` in ``action_dim``
+    dimensions: 10 for ``"exact"`` (its Newton steps are checked up to there), ``10 d`` for
+    ``"isotropic"`` (it solves for ``delta / d``) and ``0.18 d`` for ``"reference"`` (whose
+    reverse-KL problem has several stationary points beyond ``delta / d`` of about 0.26).
+    For a configuration's checks, before any environment is built."""
+    if method not in GAUSSIAN_METHODS:
+        raise ValueError(f"method must be one of {GAUSSIAN_METHODS}, got {method!r}.")
+    if isinstance(action_dim, bool) or not isinstance(action_dim, int) or action_dim < 1:
+        raise ValueError(f"action_dim must be a positive integer, got {action_dim!r}.")
+    if method == "exact":
+        return _MAX_GAUSSIAN_DELTA
+    per_dim = _REFERENCE_MAX_DELTA_PER_DIM if method == "reference" else _MAX_GAUSSIAN_DELTA
+    return per_dim * action_dim
 
 
 def _too_big_delta(delta, scale: int) -> str:

@@ -212,6 +212,24 @@ class TRGClipPPOLoss(BoundsAttributes, ClipPPOLoss):
             self._trg["dist"] = (out[1], out[0].detach().clone())
         return out
 
+    def _check_estimator_inputs(self, tensordict) -> None:
+        # without an advantage ClipPPOLoss runs its value estimator, which reads the next
+        # step's reward, done and terminated; name what is missing rather than fail on None
+        est = self.value_estimator.tensor_keys
+        present = tensordict.keys(True)
+        missing = []
+        for name in ("reward", "done", "terminated"):
+            key = getattr(est, name)
+            key = ("next", *key) if isinstance(key, tuple) else ("next", key)
+            if key not in present:
+                missing.append(key)
+        if missing:
+            raise KeyError(
+                f"TRGClipPPOLoss needs the advantage at {self.tensor_keys.advantage!r} (set "
+                f"the key with set_keys(advantage=...)), or the value estimator's inputs to "
+                f"compute it as ClipPPOLoss does: {missing} missing from the tensordict."
+            )
+
     def _advantage(self, tensordict):
         # as ClipPPOLoss.forward computes it, on a shallow copy: the parent computes it
         # again where it is missing, so its advantage_norm statistics update as usual
@@ -227,6 +245,7 @@ class TRGClipPPOLoss(BoundsAttributes, ClipPPOLoss):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         advantage = tensordict.get(self.tensor_keys.advantage, None)
         if advantage is None:
+            self._check_estimator_inputs(tensordict)
             advantage = functools.partial(self._advantage, tensordict)
         bounds = self.bounds_source(
             tensordict, self.tensor_keys, self.truncation_epsilon, advantage=advantage

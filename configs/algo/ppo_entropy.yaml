@@ -1,4 +1,7 @@
 # PPO with an entropy bonus, one of the paper's exploration baselines
+defaults:
+  - schema_ppo  # the schema (experiments/schema.py) this file fills
+  - _self_
 name: ppo_entropy
 loss: ppo
 clip_epsilon: 0.2

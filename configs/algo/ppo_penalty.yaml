@@ -1,4 +1,7 @@
 # PPO with the adaptive KL penalty (TorchRL's KLPENPPOLoss), Schulman et al. 2017 settings
+defaults:
+  - schema_kl_penalty  # the schema (experiments/schema.py) this file fills
+  - _self_
 name: ppo_penalty
 loss: kl_penalty
 clip_epsilon: 0.2   # unused by the loss; kept for the logged PPO reference range

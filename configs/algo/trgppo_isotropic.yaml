@@ -1,6 +1,9 @@
 # TRGPPO with the isotropic reduction as the paper's TEXT states it: KL(old || new),
 # truncated to PPO's range, delta from eps = 0.2 at the mode (upper side by default).
 # The released code differs (reverse KL, no truncation): that is algo=trgppo_paper.
+defaults:
+  - schema_trgppo  # the schema (experiments/schema.py) this file fills
+  - _self_
 name: trgppo_isotropic
 loss: trgppo
 clip_epsilon: 0.2

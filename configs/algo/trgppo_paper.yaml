@@ -3,6 +3,9 @@
 # for the reverse KL(new || old) (KL2Clip_reduce.py:169-175), delta from eps = 0.2 by its
 # cliprange2delta on the upper side, u(0) = 1 + eps (KL2Clip_reduce.py:85-93), and no
 # truncation to PPO's range (ppo2.py:466-489, adaptive_range='').
+defaults:
+  - schema_trgppo  # the schema (experiments/schema.py) this file fills
+  - _self_
 name: trgppo_paper
 loss: trgppo
 clip_epsilon: 0.2

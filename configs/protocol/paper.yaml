@@ -8,7 +8,7 @@ protocol:
   reset_return_at_done: false  # vec_normalize.py:49-56: the running return is never reset
   time_limit_terminal: true    # ppo2.py Runner: dones from the env, time limits included
   # run.py:56-58: log-std 0, and -1.34 on HalfCheetah for every algorithm
-  log_std_init: ${oc.select:env.paper_log_std_init,0.0}
+  log_std_init: ${env.paper_log_std_init}  # 0 unless the env file sets one
 ppo:
   lr: 3.0e-4
   anneal_lr: false                  # run.py:44, 373-374: constant learning rate

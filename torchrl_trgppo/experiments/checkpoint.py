@@ -1,8 +1,15 @@
 """A run's checkpoint, all of it: what it holds, writing it atomically, loading it as data,
-checking a run directory and a resume against it, and restoring a trainer from it."""
+checking a run directory and a resume against it, and restoring a trainer from it.
+
+A checkpoint stands on the rows of ``metrics.csv`` written before it: it records the run's
+identity (its settings, seed and a run id drawn once, when the run starts) and, for each
+seed's file, the number of rows and a SHA-256 digest of the header and those rows. A resume
+refuses, naming the file, when the rows are missing, fewer, or not the same (another run's, or
+edited), before anything in the run folder is touched."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import signal
@@ -21,16 +28,21 @@ __all__ = [
     "CHECKPOINT_VERSION",
     "StopOnSignal",
     "check_checkpoint_matches",
+    "check_rows",
     "check_run_dir",
     "load_checkpoint",
     "read_checkpoint",
     "restore_trainer",
+    "rows_digest",
+    "rows_record",
     "save_checkpoint",
     "trainer_state",
 ]
 
 CHECKPOINT = "checkpoint.pt"
-CHECKPOINT_VERSION = 3  # 2: records the run's configuration; 3: seed-stacked networks
+# 2: records the run's configuration; 3: seed-stacked networks; 4: the run id and the rows
+# of metrics.csv it stands on
+CHECKPOINT_VERSION = 4
 
 
 def save_checkpoint(state: dict, path: str | os.PathLike) -> Path:
@@ -96,8 +108,12 @@ def check_checkpoint_matches(cfg, path: Path) -> None:
     now = _flatten(json.loads(json.dumps(run_configuration(cfg))))
     diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
     if diff:
+
+        def value(d, k):
+            return repr(d[k]) if k in d else "absent"
+
         shown = ", ".join(
-            f"{k} (checkpoint {saved.get(k)!r}, now {now.get(k)!r})" for k in diff[:6]
+            f"{k} (checkpoint {value(saved, k)}, now {value(now, k)})" for k in diff[:6]
         )
         more = f" and {len(diff) - 6} more" if len(diff) > 6 else ""
         raise ConfigError(
@@ -105,6 +121,58 @@ def check_checkpoint_matches(cfg, path: Path) -> None:
             f"was written with: {shown}{more}. Resume with the run's own settings, or start "
             f"a new run in another directory."
         )
+
+
+def rows_digest(path: Path, rows: int) -> str | None:
+    """SHA-256 of the header and the first ``rows`` rows of the CSV file at ``path`` (None:
+    the file is missing or has fewer rows)."""
+    path = Path(path)
+    if not path.is_file():
+        return None
+    with path.open("rb") as f:
+        lines = f.readlines()
+    if len(lines) < rows + 1:
+        return None
+    return hashlib.sha256(b"".join(lines[: rows + 1])).hexdigest()
+
+
+def rows_record(trainer) -> list[dict]:
+    """What a checkpoint stands on: each seed's ``metrics.csv`` (relative to the run
+    directory), its row count and :func:`rows_digest`."""
+    out = []
+    for d in trainer.seed_dirs:
+        path = Path(d) / "metrics.csv"
+        digest = rows_digest(path, trainer.iteration)
+        out.append({"file": path.relative_to(trainer.run_dir).as_posix(),
+                    "rows": trainer.iteration, "sha256": digest})  # fmt: skip
+    return out
+
+
+def check_rows(state: dict, run_dir: Path) -> None:
+    """Each ``metrics.csv`` the checkpoint stands on holds its rows, or a ConfigError naming
+    the file: a checkpoint copied alone, a deleted or edited row, another run's file."""
+    run_dir = Path(run_dir)
+    for record in state["rows"]:
+        path, rows = run_dir / record["file"], int(record["rows"])
+        where = (
+            f"the checkpoint in {run_dir} (run {state['run_id']}, iteration "
+            f"{state['iteration']}) stands on its first {rows} rows"
+        )
+        fix = (
+            "resume only in the folder the run wrote (copy it whole), or start a new run in "
+            "another hydra.run.dir."
+        )
+        if not path.is_file():
+            raise ConfigError(f"{path} is missing: {where}; {fix}")
+        if rows_digest(path, rows) is None:
+            with path.open("rb") as f:
+                have = max(0, sum(1 for _ in f) - 1)
+            raise ConfigError(f"{path} holds {have} rows, but {where}; {fix}")
+        if rows_digest(path, rows) != record["sha256"]:
+            raise ConfigError(
+                f"{path} does not hold the rows the checkpoint was written after ({where}, "
+                f"and they differ: another run's file, or edited); {fix}"
+            )
 
 
 def check_run_dir(cfg, run_dir: Path) -> None:
@@ -124,6 +192,7 @@ def check_run_dir(cfg, run_dir: Path) -> None:
         )
     if cfg.resume:
         check_checkpoint_matches(cfg, run_dir / CHECKPOINT)
+        check_rows(read_checkpoint(run_dir / CHECKPOINT), run_dir)
 
 
 def trainer_state(trainer) -> dict:
@@ -133,6 +202,8 @@ def trainer_state(trainer) -> dict:
     return {
         "version": CHECKPOINT_VERSION,
         "config": json.dumps(run_configuration(trainer.cfg), sort_keys=True),
+        "run_id": trainer.run_id,
+        "rows": rows_record(trainer),
         "iteration": trainer.iteration,
         "frames": trainer.frames,
         "wall_time": trainer.wall_time,
@@ -154,6 +225,7 @@ def restore_trainer(trainer, path: Path) -> None:
     """Put ``trainer`` back in the state of the checkpoint at ``path`` (and each seed's
     ``metrics.csv`` back to its rows up to it)."""
     state = read_checkpoint(path)
+    trainer.run_id = state["run_id"]
     trainer.loss.load_state_dict(state["loss"])
     trainer.optim.load_state_dict(state["optimizer"])
     trainer.iteration = int(state["iteration"])

@@ -8,20 +8,51 @@ configuration to :class:`~torchrl_trgppo.experiments.trainer.Trainer` or the ban
 from __future__ import annotations
 
 import json
+import os
 import sys
+import warnings
 from pathlib import Path
 
-from torchrl_trgppo.experiments.config import CONFIG_DIR, register_resolvers, seed_dir
+from torchrl_trgppo.experiments.config import (
+    CONFIG_DIR,
+    ConfigWarning,
+    register_resolvers,
+    seed_dir,
+)
+from torchrl_trgppo.experiments.metrics import strict_json
 
 __all__ = [
     "CONFIG_DIR",
     "bandit_main",
     "make_logger",
+    "register_configs",
     "run_bandits",
     "seed_dir",
     "train",
     "train_main",
+    "write_hydra_record",
 ]
+
+
+def register_configs() -> None:
+    """Put the schema (:mod:`~torchrl_trgppo.experiments.schema`) in Hydra's ConfigStore,
+    under the names ``configs/`` lists in its defaults, and register the resolvers;
+    idempotent. This module calls it on import, so Hydra's launchers' worker processes
+    (which import the task function) compose with it too; a script of its own that composes
+    ``configs/`` (``hydra.compose``) imports this module first."""
+    from hydra.core.config_store import ConfigStore
+
+    from torchrl_trgppo.experiments import schema
+
+    register_resolvers()
+    cs = ConfigStore.instance()
+    cs.store(name="train_schema", node=schema.TrainConfig)
+    cs.store(name="bandit_schema", node=schema.BanditConfig)
+    for name, node in schema.ALGO_SCHEMAS.items():
+        cs.store(group="algo", name=name, node=node)
+
+
+register_configs()
 
 
 def make_logger(cfg, run_dir: str):
@@ -40,25 +71,73 @@ def make_logger(cfg, run_dir: str):
     )
 
 
+def write_hydra_record(cfg, run_dir: str) -> None:
+    """``.hydra/config.yaml``, ``hydra.yaml`` and ``overrides.yaml`` in ``run_dir``, as Hydra
+    writes them, once the run's settings and its folder are accepted: ``configs/config.yaml``
+    sets ``hydra.output_subdir: null``, so a refused resume leaves the earlier record (which
+    ``benchmarks/bench_kl_one_update.py`` and the report read) as it was."""
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf
+
+    hydra_cfg = HydraConfig.get()
+    out = Path(run_dir) / ".hydra"
+    out.mkdir(parents=True, exist_ok=True)
+    records = {
+        "config.yaml": cfg,
+        "hydra.yaml": OmegaConf.create({"hydra": hydra_cfg}),
+        "overrides.yaml": OmegaConf.create(list(hydra_cfg.overrides.task)),
+    }
+    for name, node in records.items():
+        tmp = out / f"{name}.tmp"
+        OmegaConf.save(node, tmp)
+        os.replace(tmp, out / name)
+
+
+def _show_warnings(caught) -> None:
+    # the configuration's as one line each; any other as Python shows it
+    for w in caught:
+        if issubclass(w.category, ConfigWarning):
+            print(f"warning: {w.message}", file=sys.stderr)
+        else:
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
+
+
 def train(cfg) -> dict:
-    """Run one training job in Hydra's output directory; print and return its summary."""
+    """Run one training job in Hydra's output directory; print and return its summary.
+
+    Exit status: 0 when the run trained to ``total_frames`` or ``stop_at_frames``; 2 for a
+    configuration or run folder it refuses (nothing in the folder is touched); 3 when
+    training diverged (``summary.json``'s ``status`` is ``"diverged"``); 128 + the signal's
+    number after SIGINT or SIGTERM (``"stopped"``, with a checkpoint to resume from).
+    """
     from hydra.core.hydra_config import HydraConfig
 
     from torchrl_trgppo.experiments.trainer import ConfigError, Trainer
 
     run_dir = HydraConfig.get().runtime.output_dir
+    caught = []
     try:
-        trainer = Trainer(cfg, run_dir, logger=None)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", ConfigWarning)
+            trainer = Trainer(cfg, run_dir, logger=None)
     except ConfigError as err:
+        _show_warnings(caught)
         print(f"configuration error: {err}", file=sys.stderr)
         raise SystemExit(2) from None
     except (ValueError, TypeError) as err:  # a setting of the wrong kind deeper down
+        _show_warnings(caught)
         print(f"configuration error: {type(err).__name__}: {err}", file=sys.stderr)
         raise SystemExit(2) from None
+    _show_warnings(caught)
+    write_hydra_record(cfg, run_dir)
     trainer.logger = make_logger(cfg, run_dir)
     summary = trainer.run(progress=bool(cfg.progress))
-    print(json.dumps(summary, indent=2))
+    print(json.dumps(strict_json(summary), indent=2))
     print(f"run directory: {run_dir}")
+    if trainer.status == "diverged":
+        raise SystemExit(3)
+    if trainer.stopped_by is not None:
+        raise SystemExit(128 + int(trainer.stopped_by))
     return summary
 
 

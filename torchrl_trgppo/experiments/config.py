@@ -8,17 +8,26 @@ DictConfig; ``configs/config.yaml`` documents every field); nothing here imports
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
+import functools
 import math
+import os
+import warnings
 from pathlib import Path
 
-from torchrl_trgppo.kl2clip import DELTA_SIDES, GAUSSIAN_METHODS
+from torchrl_trgppo.kl2clip import DELTA_SIDES, GAUSSIAN_METHODS, max_gaussian_delta
 
 __all__ = [
     "BETA_UPDATES",
     "CONFIG_DIR",
+    "LOGGER_BACKENDS",
     "ConfigError",
+    "ConfigWarning",
     "bounds_settings",
+    "frames_note",
     "num_seeds",
+    "planned_frames",
     "protocol_settings",
     "register_resolvers",
     "run_configuration",
@@ -70,6 +79,38 @@ class ConfigError(ValueError):
     """A configuration that cannot run; the message names the setting."""
 
 
+class ConfigWarning(UserWarning):
+    """A configuration that runs, but not as its settings suggest; the message says the cost."""
+
+
+LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "mlflow", "none")
+
+
+def _check_known_keys(node, prefix: str = "") -> None:
+    """Every key is one of its node's schema (:mod:`~torchrl_trgppo.experiments.schema`).
+
+    OmegaConf refuses an unknown key at composition, except one added with Hydra's ``+``
+    (``+ppo.gama=0.9``, Hydra's own hint for the typo ``ppo.gama``), which is recorded and
+    would be ignored. A configuration without a schema (a plain mapping) is not checked."""
+    from omegaconf import DictConfig, OmegaConf
+
+    if not isinstance(node, DictConfig):
+        return
+    cls = OmegaConf.get_type(node)
+    known = {f.name for f in dataclasses.fields(cls)} if dataclasses.is_dataclass(cls) else None
+    for key in node.keys():
+        if known is not None and key not in known:
+            close = difflib.get_close_matches(str(key), sorted(known), n=1, cutoff=0.6)
+            hint = f" Did you mean {prefix}{close[0]}?" if close else ""
+            raise ConfigError(
+                f"{prefix}{key} is not a setting of this app (its schema is "
+                f"{cls.__name__} in torchrl_trgppo/experiments/schema.py); it would be "
+                f"recorded and ignored.{hint}"
+            )
+        if OmegaConf.is_dict(node._get_node(key)):
+            _check_known_keys(node[key], f"{prefix}{key}.")
+
+
 def _check_types(cfg) -> None:
     """Types and ranges of the numeric and boolean settings, each named when wrong."""
 
@@ -93,14 +134,33 @@ def _check_types(cfg) -> None:
         ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
         ok = ok and (low < v if low_open else low <= v) and v <= high
         if not ok:
+            side = ">" if low_open else ">="
+            if low == -math.inf:
+                raise ConfigError(f"{path} must be a finite number, got {v!r}.")
+            if high == math.inf:
+                raise ConfigError(f"{path} must be a finite number {side} {low}, got {v!r}.")
             side = "(" if low_open else "["
             raise ConfigError(f"{path} must lie in {side}{low}, {high}], got {v!r}.")
 
-    for path in ("seed",):
+    for path in ("seed", "eval.every"):
         integer(path, 0)
     for path in ("total_frames", "threads", "checkpoint_every", "ppo.frames_per_batch",
-                 "ppo.epochs", "ppo.minibatch_size", "collector.num_envs"):  # fmt: skip
+                 "ppo.epochs", "ppo.minibatch_size", "collector.num_envs",
+                 "collector.num_workers", "eval.episodes", "stop_at_frames"):  # fmt: skip
         integer(path, 1)
+    number("ppo.lr", 0.0, math.inf)
+    number("algo.clip_epsilon", 0.0, 1.0)
+    number("protocol.log_std_init", -math.inf, math.inf)
+    hidden = get("ppo.hidden")
+    if hidden is not None and (
+        isinstance(hidden, (str, bytes))
+        or not hasattr(hidden, "__len__")
+        or len(hidden) == 0
+        or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in hidden)
+    ):
+        raise ConfigError(
+            f"ppo.hidden must be a non-empty list of layer widths >= 1, got {hidden!r}."
+        )
     number("ppo.gamma", 0.0, 1.0)
     number("ppo.gae_lambda", 0.0, 1.0)
     number("ppo.max_grad_norm", 0.0, math.inf)
@@ -172,6 +232,7 @@ def validate_config(cfg, run_dir: Path | None = None) -> None:
     :func:`~torchrl_trgppo.experiments.checkpoint.check_run_dir`; ``run_dir`` is accepted
     and unused, for callers of the older signature.
     """
+    _check_known_keys(cfg)
     _check_types(cfg)
     _check_num_seeds(cfg)
     _check_env_id(str(cfg.env.id))
@@ -261,6 +322,82 @@ def validate_config(cfg, run_dir: Path | None = None) -> None:
         raise ConfigError(f"checkpoint_every must be positive, got {cfg.checkpoint_every}.")
     if cfg.env.kind not in ("mujoco", "classic", "atari"):
         raise ConfigError(f"env.kind must be mujoco, classic or atari, got {cfg.env.kind!r}.")
+    logger = cfg.get("logger", None)
+    if logger is not None and logger.backend not in LOGGER_BACKENDS:
+        raise ConfigError(
+            f"logger.backend must be one of {LOGGER_BACKENDS}, got {logger.backend!r} "
+            f"(or pick a file: logger=csv, tensorboard, wandb, none)."
+        )
+    if algo.loss == "trgppo" and algo.delta != "auto" and cfg.env.kind != "atari":
+        _check_gaussian_delta(float(algo.delta), str(algo.method), str(cfg.env.id))
+    _warn_threads(int(cfg.threads))
+    note = frames_note(cfg)
+    if note is not None:
+        warnings.warn(note, ConfigWarning, stacklevel=2)
+
+
+@functools.cache
+def _action_dim(env_id: str) -> int | None:
+    """The dimension of ``env_id``'s continuous action space (None: not continuous), from a
+    throwaway instance: the spaces are known only once the environment is made."""
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    try:
+        space = env.action_space
+        return int(math.prod(space.shape)) if isinstance(space, gym.spaces.Box) else None
+    finally:
+        env.close()
+
+
+def _check_gaussian_delta(delta: float, method: str, env_id: str) -> None:
+    d = _action_dim(env_id)
+    if d is None:
+        return
+    top = max_gaussian_delta(method, d)
+    if delta > top:
+        per_dim = " (delta / d at most 0.18)" if method == "reference" else ""
+        raise ConfigError(
+            f"algo.delta={delta:g} is above what algo.method={method} solves for {env_id}'s "
+            f"{d} action dimensions: at most {top:g}{per_dim}. delta=auto gives PPO's range "
+            f"at the mode (about 0.02-0.04 at eps = 0.2)."
+        )
+
+
+def _warn_threads(threads: int) -> None:
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    if threads > cores:
+        warnings.warn(
+            f"threads={threads} is more than the {cores} cores this process may use: torch's "
+            f"threads then wait for each other at every operation, which makes the small "
+            f"networks' updates many times slower (about 50x at threads=999 on 2 cores); "
+            f"threads=1 is the fastest for 64-unit MLPs.",
+            ConfigWarning,
+            stacklevel=3,
+        )
+
+
+def planned_frames(cfg) -> int:
+    """The frames per seed a run trains: ``total_frames`` rounded up to whole batches (the
+    loop collects a batch while fewer than ``total_frames`` frames are trained)."""
+    batch = int(cfg.ppo.frames_per_batch)
+    return -(-int(cfg.total_frames) // batch) * batch
+
+
+def frames_note(cfg) -> str | None:
+    """The line that says ``total_frames`` is rounded up to whole batches, or None."""
+    planned = planned_frames(cfg)
+    if planned == int(cfg.total_frames):
+        return None
+    return (
+        f"total_frames={cfg.total_frames} is not a multiple of the batch "
+        f"(ppo.frames_per_batch={cfg.ppo.frames_per_batch}): the run trains {planned} frames "
+        f"({planned // int(cfg.ppo.frames_per_batch)} batches); the learning rate and bound "
+        f"annealing follow total_frames. summary.json records both."
+    )
 
 
 def run_configuration(cfg) -> dict:

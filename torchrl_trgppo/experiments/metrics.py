@@ -27,6 +27,7 @@ __all__ = [
     "machine",
     "plot_learning_curve",
     "read_metrics",
+    "strict_json",
     "summarize_metrics",
     "timesteps_to_threshold",
     "truncate_csv",
@@ -118,6 +119,7 @@ class MetricsLog:
             writer = csv.DictWriter(f, fieldnames=fields, restval=math.nan, extrasaction="ignore")
             if new_file:
                 writer.writeheader()
+                f.flush()  # a checkpoint before the first row stands on the header
             self.writers.append((f, writer))
 
     def write(self, rows: list[dict], frames: int) -> None:
@@ -176,6 +178,18 @@ def machine() -> str:
     )
 
 
+def strict_json(value):
+    """``value`` with every non-finite float as None, so that ``json.dumps`` writes strict
+    JSON (``null``; Python's ``NaN`` and ``Infinity`` are not JSON)."""
+    if isinstance(value, dict):
+        return {k: strict_json(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [strict_json(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
 def write_summary(run_dir: Path, summary: dict, title: str, threshold=None) -> dict:
     """``summary.json`` (atomically) and ``learning_curve.png`` of the run in ``run_dir``:
     :func:`summarize_metrics` of its ``metrics.csv`` updated with ``summary`` and the
@@ -184,7 +198,7 @@ def write_summary(run_dir: Path, summary: dict, title: str, threshold=None) -> d
     out = summarize_metrics(run_dir / "metrics.csv", threshold=threshold)
     out.update(summary, machine=machine())
     tmp = run_dir / "summary.json.tmp"
-    tmp.write_text(json.dumps(out, indent=2) + "\n")
+    tmp.write_text(json.dumps(strict_json(out), indent=2, allow_nan=False) + "\n")
     os.replace(tmp, run_dir / "summary.json")
     plot_learning_curve(
         run_dir / "metrics.csv", run_dir / "learning_curve.png", title=title, threshold=threshold
@@ -255,6 +269,7 @@ def summarize_metrics(path: str | Path, total_frames: int | None = None, thresho
         return {"frames": 0}
     frames = int(m["frames"][-1])
     wall = float(m["time_s"][-1])
+    kl_max = m["kl_max"][np.isfinite(m["kl_max"])]
     return {
         "frames": frames,
         "iterations": len(m["frames"]),
@@ -264,7 +279,7 @@ def summarize_metrics(path: str | Path, total_frames: int | None = None, thresho
         "final_return_mean100": float(m["return_mean100"][-1]),
         "threshold": threshold,
         "timesteps_to_threshold": timesteps_to_threshold(m, threshold),
-        "max_kl_mean": float(np.nanmean(m["kl_max"])),
+        "max_kl_mean": float(kl_max.mean()) if len(kl_max) else math.nan,
         "eval_return_last40": last_share_mean(m["eval_return"], 0.4)
         if "eval_return" in m
         else math.nan,

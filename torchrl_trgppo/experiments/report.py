@@ -216,8 +216,36 @@ def _cells(runs: list[dict]):
         yield key, [r for r in runs if (r.get("protocol", "modern"), r["env"], r["algo"]) == key]
 
 
-def write_table(runs: list[dict], out: Path) -> str:
-    """The paper's Table 1 in its own format, twice: per-seed statistics and paper-style."""
+def diverged_runs(root: str | Path) -> list[Path]:
+    """The run folders below ``root`` whose ``summary.json`` says ``"status": "diverged"``
+    (training stopped at a non-finite loss, gradient, parameter or return): the tables
+    leave them out and say so."""
+    out = []
+    for path in sorted(Path(root).rglob("summary.json")):
+        try:
+            status = json.loads(path.read_text()).get("status")
+        except (OSError, ValueError, AttributeError):
+            continue
+        if status == "diverged":
+            out.append(path.parent)
+    return out
+
+
+def diverged_line(diverged: list[Path], root: str | Path) -> str:
+    """The line the tables carry about the diverged runs they leave out ("" if none)."""
+    if not diverged:
+        return ""
+    names = ", ".join(str(p.relative_to(root)) if p.is_relative_to(root) else str(p)
+                      for p in diverged)  # fmt: skip
+    return (
+        f"Left out of these tables: {len(diverged)} run(s) that diverged (summary.json "
+        f"status 'diverged'): {names}.\n"
+    )
+
+
+def write_table(runs: list[dict], out: Path, note: str = "") -> str:
+    """The paper's Table 1 in its own format, twice: per-seed statistics and paper-style;
+    ``note`` (the diverged runs left out) first."""
     lines = [
         "Per seed (each run's own training episodes, then over seeds):",
         "",
@@ -257,7 +285,7 @@ def write_table(runs: list[dict], out: Path) -> str:
                 f"| {protocol} | {env} | {algo} | {ps['seeds']} | {t_s} | "
                 f"{ps['avg_return_last40']:.1f} | {paper_s} |"
             )
-    text = "\n".join(lines) + "\n"
+    text = (note + "\n" if note else "") + "\n".join(lines) + "\n"
     if len(paper_style) > 4:
         text += "\n" + "\n".join(paper_style) + "\n"
     text += "\n" + stability_table(runs)
@@ -556,8 +584,9 @@ def report(runs_dir, out_dir, copy_metrics: bool = False, command: str | None = 
                 dest.write_bytes(Path(r["path"]).read_bytes())
                 if r.get("machine"):
                     (dest.parent / "machine.txt").write_text(r["machine"] + "\n")
+    note = diverged_line(diverged_runs(runs_dir), Path(runs_dir))
     write_summary_csv(runs, out)
-    table = write_table(runs, out)
+    table = write_table(runs, out, note)
     plot_figures(runs, out)
     stats = rliable_statistics(runs, _env_ids())
     write_statistics(stats, out / "statistics.json")

@@ -14,10 +14,13 @@ loss and the ``KLToClip`` call. Every tensor carries the seed dimension first
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import os
+import sys
 import time
+import uuid
 from collections import deque
 from pathlib import Path
 
@@ -36,7 +39,12 @@ from torchrl_trgppo.experiments.checkpoint import (
     save_checkpoint,
     trainer_state,
 )
-from torchrl_trgppo.experiments.config import ConfigError, num_seeds, validate_config
+from torchrl_trgppo.experiments.config import (
+    ConfigError,
+    num_seeds,
+    planned_frames,
+    validate_config,
+)
 from torchrl_trgppo.experiments.metrics import (
     METRIC_FIELDS,
     MetricsLog,
@@ -51,7 +59,12 @@ from torchrl_trgppo.experiments.seed_losses import (
 from torchrl_trgppo.kl2clip import log_epsilon_sides
 
 # METRIC_FIELDS and clip_grad_norm_per_seed_ are imported from here by earlier code
-__all__ = ["METRIC_FIELDS", "ConfigError", "Trainer", "clip_grad_norm_per_seed_"]
+__all__ = ["METRIC_FIELDS", "STATUSES", "ConfigError", "Trainer", "clip_grad_norm_per_seed_"]
+
+#: a run's ``status`` in ``summary.json``: trained to ``total_frames``; ended early by
+#: ``stop_at_frames``; stopped by a signal (both resumable); stopped by a non-finite loss,
+#: gradient norm, parameter or return (its checkpoint holds the last finite state)
+STATUSES = ("complete", "partial", "stopped", "diverged")
 
 
 class Trainer:
@@ -97,8 +110,11 @@ class Trainer:
         self._loss_keys = None
         self.iteration, self.frames, self.wall_time = 0, 0, 0.0  # frames per seed
         self.recent_returns = [deque(maxlen=100) for _ in range(n)]
+        self.run_id = uuid.uuid4().hex  # drawn once; a resume reads the checkpoint's
+        self.status, self.stopped_by, self.divergence = None, None, None
         if cfg.resume:
             restore_trainer(self, self.run_dir / CHECKPOINT)
+        self.last_finite = None  # the state after the last iteration that stayed finite
 
     def run(self, progress: bool = True):
         """Train until ``total_frames`` (or ``stop_at_frames``) per seed, or a signal.
@@ -110,9 +126,10 @@ class Trainer:
         batches = iter(self.collector)
         start, wall_at_start = time.perf_counter(), self.wall_time
         log = MetricsLog(self.seed_dirs, self.seeds, self.iteration, self.logger)
+        self.last_finite = copy.deepcopy(trainer_state(self))
         try:
             with StopOnSignal(self.run_dir) as stop, self._progress_bar(progress) as bar, log:
-                while self.frames < end and not stop.requested:
+                while self.frames < end and not stop.requested and self.divergence is None:
                     t0 = time.perf_counter()
                     lr = self._set_lr()
                     batch = self._seed_major(next(batches))  # collect
@@ -120,7 +137,7 @@ class Trainer:
                     data = self.prepare(batch)  # GAE, bounds, advantages
                     old_dist = old_distribution(self.actor, data)
                     t2 = time.perf_counter()
-                    losses = self.update(data)  # epochs of minibatch steps
+                    losses, grad_norm = self.update(data)  # epochs of minibatch steps
                     t3 = time.perf_counter()
                     stats = self.policy_stats(data, old_dist)  # how far the policy moved
                     self._adapt_penalty(stats)
@@ -137,15 +154,61 @@ class Trainer:
                     log.write(rows, self.frames)  # log
                     bar.update(self.frames_per_batch)
                     bar.set_postfix(ret=_mean_return(rows), refresh=False)  # tqdm shows frames/s
+                    self.divergence = self.check_finite(data, losses, grad_norm)  # diverged?
+                    if self.divergence is not None:
+                        break  # the checkpoint keeps the last finite state
+                    # what a divergence in a later iteration falls back to
+                    self.last_finite = copy.deepcopy(trainer_state(self))
                     if self.frames % int(self.cfg.checkpoint_every) < self.frames_per_batch:
-                        self.save()  # checkpoint: this batch crossed a multiple of the interval
-                self.save()  # the last iteration, also after a signal (resume=true goes on)
+                        # checkpoint: this batch crossed a multiple of the interval
+                        save_checkpoint(self.last_finite, self.run_dir / CHECKPOINT)
+                if self.divergence is None:
+                    self.save()  # the last iteration, also after a signal (resume=true goes on)
+                else:
+                    save_checkpoint(self.last_finite, self.run_dir / CHECKPOINT)
+                    print(f"{self.divergence} The checkpoint holds the last finite state "
+                          f"(iteration {self.last_finite['iteration']}); summary.json says "
+                          f"status 'diverged'.", file=sys.stderr, flush=True)  # fmt: skip
+                self.stopped_by = stop.signum
         finally:
             self.collector.shutdown()
             if self.evaluator is not None:
                 self.evaluator.close()
+        if self.divergence is not None:
+            self.status = "diverged"
+        elif self.frames >= self.total_frames:
+            self.status = "complete"
+        else:
+            self.status = "stopped" if self.stopped_by is not None else "partial"
         summaries = self.finish()
         return summaries[0] if self.num_seeds == 1 else summaries
+
+    @torch.no_grad()
+    def check_finite(self, data, losses, grad_norm) -> str | None:
+        """A line naming the first non-finite quantity of this iteration and its seed, or
+        None: the losses, the gradient norms, the parameters and the rewards and episode
+        returns collected. One host read per iteration."""
+        n = self.num_seeds
+        checks = {f"loss ({k})": v for k, v in losses.items()
+                  if k.startswith("loss_") and k in self._computed}  # fmt: skip
+        checks["gradient norm"] = grad_norm
+        for name, p in self.loss.named_parameters():
+            per_seed = p.shape[0] == n if n > 1 and p.ndim else False
+            flat = p.reshape(n, -1) if per_seed else p.reshape(1, -1).expand(n, -1)
+            checks[f"parameter {name}"] = flat
+        for key in (("next", "reward"), ("next", "episode_return")):
+            if key in data.keys(True):
+                checks[f"{key[1].replace('_', ' ')}"] = data.get(key).reshape(n, -1)
+        finite = torch.stack(
+            [torch.isfinite(v.reshape(n, -1)).all(-1) for v in checks.values()]
+        ).tolist()
+        for name, ok in zip(checks, finite):
+            bad = [s for s, good in zip(self.seeds, ok) if not good]
+            if bad:
+                seeds = f"seed {bad[0]}" if len(bad) == 1 else f"seeds {bad}"
+                return (f"Training diverged at iteration {self.iteration} ({seeds}): the "
+                        f"{name} is not finite.")  # fmt: skip
+        return None
 
     # -- the steps of an iteration ----------------------------------------------------------
     def _set_lr(self) -> float:
@@ -195,8 +258,9 @@ class Trainer:
             ]
         return data.select(*self._loss_keys)
 
-    def update(self, data) -> dict[str, torch.Tensor]:
-        """Epochs of minibatch steps on a ``[seed, sample]`` batch; per-seed mean losses.
+    def update(self, data) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """Epochs of minibatch steps on a ``[seed, sample]`` batch; per-seed mean losses and
+        the largest gradient norm of the iteration (before clipping), per seed.
 
         Each seed's loss is the mean over its own samples; their sum is differentiated, so
         seed ``k``'s gradient is exactly its solo gradient. Gradients are clipped per seed.
@@ -209,6 +273,7 @@ class Trainer:
             buffer.extend(inputs[k])
         keys = ("loss_objective", "loss_critic", "loss_entropy", "clip_fraction")
         acc = {k: [] for k in keys}
+        norms = []
         max_norm = float(ppo.max_grad_norm)
         for _ in range(int(ppo.epochs)):
             epoch = torch.stack([buffer.sample() for buffer in self.buffers])
@@ -223,9 +288,10 @@ class Trainer:
                 self.optim.zero_grad(set_to_none=True)
                 total.backward()
                 if n == 1:  # the solo run, exactly as before
-                    nn.utils.clip_grad_norm_(self.params, max_norm, foreach=True)
+                    norm = nn.utils.clip_grad_norm_(self.params, max_norm, foreach=True)
                 else:
-                    clip_grad_norm_per_seed_(self.params, max_norm)
+                    norm = clip_grad_norm_per_seed_(self.params, max_norm)
+                norms.append(norm.detach().reshape(-1).expand(n))
                 self.optim.step()
                 for k, v in per_seed.items():
                     acc[k].append(v.detach())
@@ -234,7 +300,10 @@ class Trainer:
                 elif "clip_fraction" in out.keys():
                     acc["clip_fraction"].append(out["clip_fraction"].detach().expand(n))
         nan = torch.full((n,), math.nan)
-        return {k: torch.stack(v).mean(0) if v else nan for k, v in acc.items()}
+        self._computed = {k for k, v in acc.items() if v}
+        # the largest gradient norm (before clipping) of the iteration, per seed
+        grad_norm = torch.stack(norms).amax(0)
+        return {k: torch.stack(v).mean(0) if v else nan for k, v in acc.items()}, grad_norm
 
     @torch.no_grad()
     def policy_stats(self, data, old_dist) -> dict[str, torch.Tensor]:
@@ -283,8 +352,12 @@ class Trainer:
         for seed, d in zip(self.seeds, self.seed_dirs):
             identity = {"env": cfg.env.name, "algo": cfg.algo.name,
                         "protocol": self.protocol["name"], "seed": seed,
+                        "run_id": self.run_id, "status": self.status,
                         "total_frames": self.total_frames,
-                        "complete": self.frames >= self.total_frames}  # fmt: skip
+                        "frames_planned": planned_frames(cfg),
+                        "complete": self.status == "complete"}  # fmt: skip
+            if self.status == "diverged":
+                identity["diverged"] = self.divergence
             title = f"{cfg.algo.name} on {cfg.env.id} (seed {seed})"
             summaries.append(write_summary(d, identity, title, self.spec.threshold))
         return summaries
