@@ -6,10 +6,12 @@ and environment creation included), interleaved over ``--repeats`` rounds:
 * Stable-Baselines3 PPO with the same settings (2048 steps, 10 epochs, minibatches of
   64, Adam 3e-4, gamma 0.99, GAE 0.95, eps 0.2, 64-64 tanh MLPs, VecNormalize);
 * this project's PPO (``examples/train.py algo=ppo``);
-* this project's TRGPPO (``examples/train.py algo=trgppo``).
+* this project's TRGPPO (``examples/train.py algo=trgppo``);
+* the same TRGPPO with ``compile=true`` (its warm-up included; inductor's on-disk cache,
+  filled by the first round, serves the later ones).
 
-Prints frames/s of each and the ratios TRGPPO/SB3 and TRGPPO/PPO. One environment, as in
-the paper and SB3's default. Needs ``pip install -e ".[bench]"``.
+Prints frames/s of each and the ratios TRGPPO/SB3, TRGPPO compiled/eager and TRGPPO/PPO.
+One environment, as in the paper and SB3's default. Needs ``pip install -e ".[bench]"``.
 
     python benchmarks/bench_throughput.py --frames 204800 --repeats 2
 
@@ -56,16 +58,18 @@ def timed(cmd) -> float:
     return elapsed
 
 
-def ours(algo: str, frames: int, workdir: str) -> list[str]:
+def ours(name: str, frames: int, workdir: str) -> list[str]:
+    algo = name.removesuffix("_compiled")
     return [
         sys.executable,
         str(ROOT / "examples" / "train.py"),
         "env=halfcheetah",
         f"algo={algo}",
         f"total_frames={frames}",
+        f"compile={name.endswith('_compiled')}",
         "progress=false",
         "logger=none",
-        f"hydra.run.dir={workdir}/{algo}",
+        f"hydra.run.dir={workdir}/{name}",
     ]
 
 
@@ -77,7 +81,7 @@ def main():
     args = parser.parse_args()
     if args.quick:
         args.frames, args.repeats = 2048, 1
-    times = {"sb3": [], "ppo": [], "trgppo": []}
+    times = {"sb3": [], "ppo": [], "trgppo": [], "trgppo_compiled": []}
     with tempfile.TemporaryDirectory() as workdir:
         for r in range(args.repeats):
             for name in times:
@@ -86,13 +90,15 @@ def main():
                 else:
                     cmd = ours(name, args.frames, f"{workdir}/{r}")
                 times[name].append(timed(cmd))
-                print(f"round {r + 1} {name:7s} {args.frames / times[name][-1]:7.0f} frames/s",
+                print(f"round {r + 1} {name:15s} {args.frames / times[name][-1]:7.0f} frames/s",
                       flush=True)  # fmt: skip
     fps = {k: args.frames / statistics.median(v) for k, v in times.items()}
     print(f"\nHalfCheetah-v5, {args.frames} frames, whole runs, median of {args.repeats}:")
     for k, v in fps.items():
-        print(f"  {k:7s} {v:7.0f} frames/s")
+        print(f"  {k:15s} {v:7.0f} frames/s")
     print(f"TRGPPO / SB3 PPO: {fps['trgppo'] / fps['sb3']:.2f}x")
+    print(f"TRGPPO compiled / SB3 PPO: {fps['trgppo_compiled'] / fps['sb3']:.2f}x")
+    print(f"TRGPPO compiled / eager: {fps['trgppo_compiled'] / fps['trgppo']:.2f}x")
     print(f"our PPO / SB3 PPO: {fps['ppo'] / fps['sb3']:.2f}x")
     print(f"TRGPPO cost over our PPO: {fps['ppo'] / fps['trgppo'] - 1:+.1%}")
 

@@ -19,7 +19,7 @@ stop_at_frames: null    # end early with a checkpoint; schedules still follow to
 resume: false           # continue the run in hydra.run.dir from its checkpoint
 checkpoint_every: 102400  # frames (a multiple of the batch keeps the interval exact)
 threads: 1              # torch threads; 1 is as fast for 64-unit MLPs and lets 2 runs share 2 cores
-compile: false          # torch.compile the loss: ~10% faster updates here, after ~30 s of warm-up
+compile: false          # torch.compile the loss (TRGPPO algorithms): faster updates after a warm-up (see README)
 progress: true          # tqdm progress bar
 
 collector:

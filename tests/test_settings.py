@@ -250,3 +250,27 @@ def test_a_non_finite_parameter_is_named_with_its_seed(tmp_path):
     assert line == (f"Training diverged at iteration 0 (seed 1): the parameter {name} is not "
                     f"finite.")  # fmt: skip
     trainer.collector.shutdown()
+
+
+def test_compile_is_refused_by_name_where_it_fails(tmp_path):
+    with pytest.raises(ConfigError, match=r"compile=true is for the TRGPPO algorithms.*algo=ppo"):
+        Trainer(cfg_for("algo=ppo", "compile=true"), tmp_path)
+    with pytest.raises(ConfigError, match=r"compile=true .*KLPENPPOLoss"):
+        Trainer(cfg_for("algo=ppo_penalty", "compile=true"), tmp_path)
+
+
+@pytest.mark.slow
+@pytest.mark.compile
+@pytest.mark.parametrize("extra", [["env=hopper"], ["env=cartpole", "num_seeds=2"]])
+def test_compiled_training_runs_without_graph_breaks(tmp_path, extra):
+    """compile=true trains TRGPPO with one graph per minibatch step (seed-stacked too):
+    the loss reads its stored bounds without a host read and the value clip is a number."""
+    import torch._dynamo as dynamo
+
+    dynamo.reset()
+    dynamo.utils.counters.clear()
+    cfg = cfg_for(*extra, *TINY[1:], "total_frames=512", "compile=true", "eval.every=0")
+    summary = Trainer(cfg, tmp_path).run(progress=False)
+    summary = summary if isinstance(summary, dict) else summary[0]
+    assert summary["status"] == "complete"
+    assert sum(dynamo.utils.counters["graph_break"].values()) == 0

@@ -62,14 +62,17 @@ def test_every_env_and_algo_composes():
         "ppo_wide",
         "ppo_penalty",
     }
+    # every pair under the default protocol; protocol=paper with every env and every algo
+    # (a file sets its own group's keys, so the pairs add nothing there; a compose of the
+    # typed configuration costs about 0.2 s)
     for env in ENVS:
         for algo in ALGOS:
-            for protocol in ("modern", "paper"):
-                cfg = cfg_for(f"env={env}", f"algo={algo}", f"protocol={protocol}")
-                assert cfg.protocol.name == protocol
             cfg = cfg_for(f"env={env}", f"algo={algo}")
             assert cfg.env.name == env and cfg.algo.name == algo
             assert cfg.total_frames > 0 and cfg.ppo.frames_per_batch % cfg.ppo.minibatch_size == 0
+    for env, algo in [*((e, "trgppo") for e in ENVS), *(("hopper", a) for a in ALGOS)]:
+        cfg = cfg_for(f"env={env}", f"algo={algo}", "protocol=paper")
+        assert (cfg.protocol.name, cfg.env.name, cfg.algo.name) == ("paper", env, algo)
     # the paper's settings are the defaults
     cfg = cfg_for()
     assert (cfg.env.id, cfg.algo.name, cfg.total_frames) == ("Hopper-v5", "trgppo", 1_000_000)

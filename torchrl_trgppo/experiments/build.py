@@ -166,10 +166,13 @@ def build_loss(cfg, actor, critic, n: int, discrete: bool):
         return loss, None, False, batch_norm
     bounds = bounds_settings(algo, discrete)
     anneal = bounds.pop("anneal")
+    # KLToClip checks the batch and its bounds once (validate=True); the loss reads them
+    # back every minibatch without a host read, and the trainer's check_finite catches a
+    # non-finite loss, gradient or parameter once per iteration
     loss = SeedTRGClipPPOLoss(
         actor, critic, clip_epsilon=eps, clip_value=clip_value,
         log_statistics=False,  # the trainer computes them once per batch
-        seed_dims=1, **bounds, **common,
+        seed_dims=1, validate=False, **bounds, **common,
     )  # fmt: skip
     kl_to_clip = KLToClip(actor, clip_epsilon=eps, seed_dims=1, **bounds)
     return loss, kl_to_clip, anneal, batch_norm

@@ -328,6 +328,13 @@ def validate_config(cfg, run_dir: Path | None = None) -> None:
             f"logger.backend must be one of {LOGGER_BACKENDS}, got {logger.backend!r} "
             f"(or pick a file: logger=csv, tensorboard, wandb, none)."
         )
+    if bool(cfg.get("compile", False)) and algo.loss != "trgppo":
+        raise ConfigError(
+            f"compile=true is for the TRGPPO algorithms (algo.loss=trgppo); "
+            f"algo={algo.name} (algo.loss={algo.loss}) fails inside torch.compile with "
+            f"TorchRL 0.15's {'KLPENPPOLoss' if algo.loss == 'kl_penalty' else 'ClipPPOLoss'} "
+            f"here (AOTAutograd's output aliasing, inductor): run it with compile=false."
+        )
     if algo.loss == "trgppo" and algo.delta != "auto" and cfg.env.kind != "atari":
         _check_gaussian_delta(float(algo.delta), str(algo.method), str(cfg.env.id))
     _warn_threads(int(cfg.threads))

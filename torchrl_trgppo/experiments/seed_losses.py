@@ -22,6 +22,7 @@ __all__ = [
     "SeedKLPENPPOLoss",
     "SeedTRGClipPPOLoss",
     "clip_grad_norm_per_seed_",
+    "clip_value_as_number",
 ]
 
 
@@ -38,9 +39,13 @@ class PerSeedClipFraction:
         self._seed_scratch["log_weight"] = out[0].detach()
         return out
 
+    #: the loss whose ``_clip_bounds`` this one records (its getter is called by name:
+    #: torch.compile reads ``super()._clip_bounds`` in a mixin as the property object)
+    base_loss: type = ClipPPOLoss
+
     @property
     def _clip_bounds(self):
-        bounds = super()._clip_bounds
+        bounds = self.base_loss._clip_bounds.fget(self)
         self._seed_scratch["bounds"] = bounds
         return bounds
 
@@ -51,17 +56,41 @@ class PerSeedClipFraction:
         clipped = lw.clamp(low.detach(), high.detach()) != lw
         return clipped.reshape(lw.shape[0], -1).to(lw.dtype).mean(-1)
 
+    def forward(self, tensordict):
+        # computed inside the forward, so that a compiled loss returns it as an output
+        # instead of leaving views of its intermediates behind in the scratch space
+        out = super().forward(tensordict)
+        out.set("seed_clip_fraction", self.seed_clip_fraction())
+        self._seed_scratch.clear()
+        return out
+
+
+def clip_value_as_number(loss) -> None:
+    """Keep a loss's ``clip_value`` as a Python float instead of TorchRL's tensor buffer.
+
+    TorchRL branches on it (``if self.clip_value:``), which under ``torch.compile`` is a
+    data-dependent branch: a graph break in every minibatch's loss, and graphs split there
+    fail to compile. A number branches on the host. It is a constant of the run (never
+    scheduled here), so nothing is lost from the state dict."""
+    value = loss._buffers.pop("clip_value", None)
+    if value is not None:
+        loss.clip_value = float(value)
+
 
 class SeedClipPPOLoss(PerSeedClipFraction, ClipPPOLoss):
     def __init__(self, *args, **kwargs):
         self._seed_scratch = {}
         super().__init__(*args, **kwargs)
+        clip_value_as_number(self)
 
 
 class SeedTRGClipPPOLoss(PerSeedClipFraction, TRGClipPPOLoss):
+    base_loss = TRGClipPPOLoss
+
     def __init__(self, *args, **kwargs):
         self._seed_scratch = {}
         super().__init__(*args, **kwargs)
+        clip_value_as_number(self)
 
 
 class SeedKLPENPPOLoss(KLPENPPOLoss):

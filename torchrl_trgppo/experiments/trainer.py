@@ -296,7 +296,7 @@ class Trainer:
                 for k, v in per_seed.items():
                     acc[k].append(v.detach())
                 if isinstance(self.loss, PerSeedClipFraction):
-                    acc["clip_fraction"].append(self.loss.seed_clip_fraction())
+                    acc["clip_fraction"].append(out["seed_clip_fraction"].detach())
                 elif "clip_fraction" in out.keys():
                     acc["clip_fraction"].append(out["clip_fraction"].detach().expand(n))
         nan = torch.full((n,), math.nan)
