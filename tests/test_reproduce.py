@@ -21,7 +21,7 @@ from torchrl_trgppo.experiments.trainer import Trainer
 register_configs()  # configs/' schema in Hydra's ConfigStore, as the app has it
 
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "mujoco"
-TIMING = {"fps", "time_s", "collect_s", "prepare_s", "update_s"}
+TIMING = {"fps", "time_s", "collect_s", "prepare_s", "update_s", "eval_s"}
 COMMITTED = sorted(RESULTS.glob("hopper/*/seed0/metrics.csv"))
 
 

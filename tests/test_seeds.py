@@ -27,7 +27,7 @@ register_configs()  # configs/' schema in Hydra's ConfigStore, as the app has it
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["ppo.frames_per_batch=256", "ppo.minibatch_size=64", "ppo.epochs=2", "progress=false",
          "logger=none"]  # fmt: skip
-TIMING = {"fps", "time_s", "collect_s", "prepare_s", "update_s"}
+TIMING = {"fps", "time_s", "collect_s", "prepare_s", "update_s", "eval_s"}
 
 
 def cfg_for(*overrides):

@@ -26,7 +26,7 @@ register_configs()  # configs/' schema in Hydra's ConfigStore, as the app has it
 ROOT = Path(__file__).resolve().parents[1]
 ENVS = sorted(p.stem for p in (ROOT / "configs" / "env").glob("*.yaml"))
 ALGOS = sorted(p.stem for p in (ROOT / "configs" / "algo").glob("*.yaml"))
-TIMING = {"fps", "time_s", "collect_s", "prepare_s", "update_s"}
+TIMING = {"fps", "time_s", "collect_s", "prepare_s", "update_s", "eval_s"}
 SMALL = ["ppo.frames_per_batch=256", "ppo.minibatch_size=64", "ppo.epochs=2", "progress=false"]
 
 
@@ -179,7 +179,7 @@ def test_same_seed_same_metrics(tmp_path):
         cfg = cfg_for("env=hopper", "total_frames=768", "seed=3", *SMALL)
         Trainer(cfg, tmp_path / str(k)).run(progress=False)
         tables.append(rows(tmp_path / str(k) / "metrics.csv"))
-    drop = {"fps", "time_s", "collect_s", "prepare_s", "update_s"}
+    drop = {"fps", "time_s", "collect_s", "prepare_s", "update_s", "eval_s"}
     strip = [[{k: v for k, v in r.items() if k not in drop} for r in t] for t in tables]
     assert strip[0] == strip[1]
 

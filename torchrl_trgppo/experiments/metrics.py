@@ -61,9 +61,10 @@ METRIC_FIELDS = [
     "collect_s",
     "prepare_s",
     "update_s",
+    "eval_s",
 ]
 #: the columns that are wall-clock times, which no two runs share
-TIMING_FIELDS = ("fps", "time_s", "collect_s", "prepare_s", "update_s")
+TIMING_FIELDS = ("fps", "time_s", "collect_s", "prepare_s", "update_s", "eval_s")
 
 
 def iteration_rows(data, per_seed: dict, recent_returns, iteration: int, frames: int,
@@ -282,6 +283,10 @@ def summarize_metrics(path: str | Path, total_frames: int | None = None, thresho
         "max_kl_mean": float(kl_max.mean()) if len(kl_max) else math.nan,
         "eval_return_last40": last_share_mean(m["eval_return"], 0.4)
         if "eval_return" in m
+        else math.nan,
+        # the share of the run's wall time its evaluation episodes took
+        "eval_share": float(np.nansum(m["eval_s"]) / wall)
+        if "eval_s" in m and wall > 0
         else math.nan,
     }
 

@@ -143,11 +143,13 @@ class Trainer:
                     self._adapt_penalty(stats)
                     self.frames += self.frames_per_batch
                     self.iteration += 1
+                    t4 = time.perf_counter()
                     eval_returns = self._evaluate()  # evaluate
-                    self.wall_time = wall_at_start + time.perf_counter() - start
-                    timing = {"fps": data.numel() / (time.perf_counter() - t0),
-                              "time_s": self.wall_time, "collect_s": t1 - t0,
-                              "prepare_s": t2 - t1, "update_s": t3 - t2}  # fmt: skip
+                    t5 = time.perf_counter()
+                    self.wall_time = wall_at_start + t5 - start
+                    timing = {"fps": data.numel() / (t5 - t0), "time_s": self.wall_time,
+                              "collect_s": t1 - t0, "prepare_s": t2 - t1,
+                              "update_s": t3 - t2, "eval_s": t5 - t4}  # fmt: skip
                     per_seed = {**stats, **losses, "eval_return": eval_returns}
                     rows = iteration_rows(data, per_seed, self.recent_returns, self.iteration,
                                           self.frames, {"lr": lr, **timing})  # fmt: skip
