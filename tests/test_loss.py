@@ -975,7 +975,7 @@ def test_bounds_layer_defaults():
     bad = log_prob.clone()
     bad[3] = float("nan")
     bad_lp = r"^log_prob \(the stored sample log-probability\) holds NaN or inf\.$"
-    bad_z = r"^the whitened action \(stored action, loc or scale\) holds NaN or inf\.$"
+    bad_z = r"^the whitened action z = \(x - loc\) / scale holds NaN or inf: a NaN or inf in "
     with pytest.raises(ValueError, match=bad_lp):
         gaussian_sample_log_bounds(z, bad, 0.005, 0.2)
     with pytest.raises(ValueError, match=bad_lp):  # a [runs, samples] batch is checked too

@@ -149,6 +149,7 @@ def test_threads_above_the_cores_warn_with_the_cost():
         validate_config(cfg_for("threads=999"))
 
 
+@pytest.mark.slow  # two processes of the CLI
 def test_total_frames_off_the_batch_is_said_and_recorded(tmp_path):
     out = run_cli(tmp_path, *TINY, "total_frames=600")
     assert out.returncode == 0, out.stderr[-2000:]
@@ -165,8 +166,7 @@ def test_a_resume_refuses_rows_that_are_not_the_checkpoints(tmp_path):
     run, other = tmp_path / "run", tmp_path / "other"
     common = [*TINY, "total_frames=1024", "stop_at_frames=768"]
     for d in (run, other):
-        out = run_cli(d, *common)
-        assert out.returncode == 0, out.stderr[-2000:]
+        assert Trainer(cfg_for(*common), d).run(progress=False)["status"] == "partial"
     record = torch.load(run / "checkpoint.pt", weights_only=True)
     assert record["rows"] == [{"file": "metrics.csv", "rows": 3,
                                "sha256": record["rows"][0]["sha256"]}]  # fmt: skip
@@ -201,6 +201,7 @@ def test_a_resume_refuses_rows_that_are_not_the_checkpoints(tmp_path):
     assert summary["run_id"] == strict(other / "summary.json")["run_id"]
 
 
+@pytest.mark.slow  # two processes of the CLI
 def test_a_refused_resume_leaves_the_run_folder_and_its_hydra_record(tmp_path):
     out = run_cli(tmp_path, *TINY, "total_frames=512")
     assert out.returncode == 0, out.stderr[-2000:]
