@@ -136,7 +136,7 @@ def train(cfg) -> dict:
     print(f"run directory: {run_dir}")
     if trainer.status == "diverged":
         raise SystemExit(3)
-    if trainer.stopped_by is not None:
+    if trainer.status == "stopped":  # a signal before the end (not one in its last iteration)
         raise SystemExit(128 + int(trainer.stopped_by))
     return summary
 

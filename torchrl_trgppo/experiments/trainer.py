@@ -108,6 +108,7 @@ class Trainer:
         ev = cfg.get("eval", None)
         self.eval_every = int(ev.every) if ev is not None else 0
         self._loss_keys = None
+        self._computed: set[str] = set()  # the losses the last update computed
         self.iteration, self.frames, self.wall_time = 0, 0, 0.0  # frames per seed
         self.recent_returns = [deque(maxlen=100) for _ in range(n)]
         self.run_id = uuid.uuid4().hex  # drawn once; a resume reads the checkpoint's
