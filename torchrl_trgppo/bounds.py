@@ -340,6 +340,14 @@ def gaussian_auto_delta_max(action_dim: int, method: str, delta_side: str = "upp
     return gaussian_delta_from_epsilon(1.0 - 1e-12, action_dim, delta_side, _auto_rule(method))
 
 
+def check_anneal_factor(factor) -> float:
+    """``factor`` as a float, or a ValueError naming it: a number in (0, 1]."""
+    ok = isinstance(factor, (int, float)) and not isinstance(factor, bool)
+    if not (ok and 0 < factor <= 1):
+        raise ValueError(f"anneal_factor must be a number in (0, 1], got {factor!r}.")
+    return float(factor)
+
+
 def anneal_log_bounds(
     log_low: torch.Tensor, log_high: torch.Tensor, factor: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -352,9 +360,7 @@ def anneal_log_bounds(
         ValueError: ``factor`` not a number in (0, 1] (NaN would give NaN bounds, a
             negative factor an inverted range, one above 1 a range wider than TRGPPO's).
     """
-    ok = isinstance(factor, (int, float)) and not isinstance(factor, bool)
-    if not (ok and 0 < factor <= 1):
-        raise ValueError(f"anneal_factor must be a number in (0, 1], got {factor!r}.")
+    check_anneal_factor(factor)
     if factor == 1.0:
         return log_low, log_high
     return torch.log1p(torch.expm1(log_low) * factor), torch.log1p(torch.expm1(log_high) * factor)
@@ -462,11 +468,7 @@ class BoundsSettings:
     def __post_init__(self, clip_epsilon):
         check_trgppo_settings(self.delta, clip_epsilon, self.method, self.delta_side)
         object.__setattr__(self, "truncate", default_truncate(self.method, self.truncate))
-        factor = self.anneal_factor
-        ok = isinstance(factor, (int, float)) and not isinstance(factor, bool)
-        if not (ok and 0 < factor <= 1):
-            raise ValueError(f"anneal_factor must lie in (0, 1], got {factor!r}.")
-        object.__setattr__(self, "anneal_factor", float(factor))
+        object.__setattr__(self, "anneal_factor", check_anneal_factor(self.anneal_factor))
         if not isinstance(self.validate, bool):
             raise ValueError(f"validate must be True or False, got {self.validate!r}.")
         object.__setattr__(self, "seed_dims", check_seed_dims(self.seed_dims))

@@ -37,6 +37,7 @@ __all__ = [
     "rows_record",
     "save_checkpoint",
     "trainer_state",
+    "write_trainer_checkpoint",
 ]
 
 CHECKPOINT = "checkpoint.pt"
@@ -136,15 +137,15 @@ def rows_digest(path: Path, rows: int) -> str | None:
     return hashlib.sha256(b"".join(lines[: rows + 1])).hexdigest()
 
 
-def rows_record(trainer) -> list[dict]:
+def rows_record(trainer, rows: int) -> list[dict]:
     """What a checkpoint stands on: each seed's ``metrics.csv`` (relative to the run
-    directory), its row count and :func:`rows_digest`."""
+    directory), its first ``rows`` rows' count and :func:`rows_digest`. The file is only
+    appended to, so the digest can be taken whenever the checkpoint is written."""
     out = []
     for d in trainer.seed_dirs:
         path = Path(d) / "metrics.csv"
-        digest = rows_digest(path, trainer.iteration)
-        out.append({"file": path.relative_to(trainer.run_dir).as_posix(),
-                    "rows": trainer.iteration, "sha256": digest})  # fmt: skip
+        out.append({"file": path.relative_to(trainer.run_dir).as_posix(), "rows": rows,
+                    "sha256": rows_digest(path, rows)})  # fmt: skip
     return out
 
 
@@ -195,15 +196,23 @@ def check_run_dir(cfg, run_dir: Path) -> None:
         check_rows(read_checkpoint(run_dir / CHECKPOINT), run_dir)
 
 
+def write_trainer_checkpoint(trainer, state: dict | None = None) -> Path:
+    """Write ``state`` (a :func:`trainer_state`; the trainer's own now by default) to the
+    run's checkpoint with the rows of ``metrics.csv`` it stands on (:func:`rows_record`)."""
+    state = trainer_state(trainer) if state is None else state
+    state = {**state, "rows": rows_record(trainer, int(state["iteration"]))}
+    return save_checkpoint(state, Path(trainer.run_dir) / CHECKPOINT)
+
+
 def trainer_state(trainer) -> dict:
     """Everything a resume needs to go on exactly: parameters, optimiser, normalisation,
-    the running episodes, generators, counters, and the run's configuration."""
+    the running episodes, generators, counters, and the run's configuration (the rows it
+    stands on are added when it is written, :func:`write_trainer_checkpoint`)."""
     collector = trainer.collector
     return {
         "version": CHECKPOINT_VERSION,
         "config": json.dumps(run_configuration(trainer.cfg), sort_keys=True),
         "run_id": trainer.run_id,
-        "rows": rows_record(trainer),
         "iteration": trainer.iteration,
         "frames": trainer.frames,
         "wall_time": trainer.wall_time,

@@ -107,8 +107,9 @@ def _check_known_keys(node, prefix: str = "") -> None:
                 f"{cls.__name__} in torchrl_trgppo/experiments/schema.py); it would be "
                 f"recorded and ignored.{hint}"
             )
-        if OmegaConf.is_dict(node._get_node(key)):
-            _check_known_keys(node[key], f"{prefix}{key}.")
+        child = node.get(key)
+        if isinstance(child, DictConfig):
+            _check_known_keys(child, f"{prefix}{key}.")
 
 
 def _check_types(cfg) -> None:

@@ -72,8 +72,9 @@ def clip_value_as_number(loss) -> None:
     data-dependent branch: a graph break in every minibatch's loss, and graphs split there
     fail to compile. A number branches on the host. It is a constant of the run (never
     scheduled here), so nothing is lost from the state dict."""
-    value = loss._buffers.pop("clip_value", None)
-    if value is not None:
+    value = getattr(loss, "clip_value", None)
+    if isinstance(value, torch.Tensor):
+        delattr(loss, "clip_value")  # the buffer
         loss.clip_value = float(value)
 
 

@@ -36,8 +36,8 @@ from torchrl_trgppo.experiments.checkpoint import (
     StopOnSignal,
     check_run_dir,
     restore_trainer,
-    save_checkpoint,
     trainer_state,
+    write_trainer_checkpoint,
 )
 from torchrl_trgppo.experiments.config import (
     ConfigError,
@@ -164,11 +164,11 @@ class Trainer:
                     self.last_finite = copy.deepcopy(trainer_state(self))
                     if self.frames % int(self.cfg.checkpoint_every) < self.frames_per_batch:
                         # checkpoint: this batch crossed a multiple of the interval
-                        save_checkpoint(self.last_finite, self.run_dir / CHECKPOINT)
+                        write_trainer_checkpoint(self, self.last_finite)
                 if self.divergence is None:
                     self.save()  # the last iteration, also after a signal (resume=true goes on)
                 else:
-                    save_checkpoint(self.last_finite, self.run_dir / CHECKPOINT)
+                    write_trainer_checkpoint(self, self.last_finite)
                     print(f"{self.divergence} The checkpoint holds the last finite state "
                           f"(iteration {self.last_finite['iteration']}); summary.json says "
                           f"status 'diverged'.", file=sys.stderr, flush=True)  # fmt: skip
@@ -339,7 +339,7 @@ class Trainer:
     # -- checkpoint, signals and the end of a run --------------------------------------------
     def save(self) -> Path:
         """Write the checkpoint of every seed atomically (temporary file, then rename)."""
-        return save_checkpoint(trainer_state(self), self.run_dir / CHECKPOINT)
+        return write_trainer_checkpoint(self)
 
     def _progress_bar(self, progress: bool):
         from tqdm.auto import tqdm
