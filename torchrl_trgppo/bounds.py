@@ -344,7 +344,7 @@ def check_anneal_factor(factor) -> float:
     """``factor`` as a float, or a ValueError naming it: a number in (0, 1]."""
     ok = isinstance(factor, (int, float)) and not isinstance(factor, bool)
     if not (ok and 0 < factor <= 1):
-        raise ValueError(f"anneal_factor must be a number in (0, 1], got {factor!r}.")
+        raise ValueError(f"anneal_factor must lie in (0, 1], got {factor!r}.")
     return float(factor)
 
 
