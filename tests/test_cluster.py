@@ -24,7 +24,7 @@ def test_a_two_job_multirun_through_submitit(tmp_path):
            "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=10",
            "hydra.launcher.cpus_per_task=1", f"hydra.sweep.dir={tmp_path}", "env=cartpole",
            "seed=0,1", "total_frames=512", "ppo.frames_per_batch=256", "progress=false",
-           "logger=none"]  # fmt: skip
+           "logger=none", "compile=false"]  # fmt: skip
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-3000:]
     for seed in (0, 1):

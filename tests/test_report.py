@@ -47,7 +47,8 @@ def test_report_on_real_runs(tmp_path):
                 cfg = compose(
                     "config",
                     overrides=["env=hopper", f"algo={algo}", f"seed={seed}", "total_frames=512",
-                               "ppo.frames_per_batch=256", "ppo.epochs=1", "progress=false"],
+                               "ppo.frames_per_batch=256", "ppo.epochs=1", "progress=false",
+                               "compile=false"],
                 )  # fmt: skip
             Trainer(cfg, tmp_path / "runs" / f"{algo}{seed}").run(progress=False)
     out = tmp_path / "out"
@@ -123,7 +124,8 @@ def test_report_reads_protocols_apart(tmp_path):
             cfg = compose(
                 "config",
                 overrides=["env=hopper", "algo=ppo", f"protocol={protocol}", "total_frames=512",
-                           "ppo.frames_per_batch=256", "ppo.epochs=1", "progress=false"],
+                           "ppo.frames_per_batch=256", "ppo.epochs=1", "progress=false",
+                           "compile=false"],
             )  # fmt: skip
         Trainer(cfg, tmp_path / "runs" / protocol).run(progress=False)
     out = tmp_path / "out"

@@ -30,7 +30,7 @@ COMMITTED = sorted(RESULTS.glob("hopper/*/seed0/metrics.csv"))
 def test_committed_seed0_first_rows(tmp_path, path):
     algo = path.parts[-3]
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
-        cfg = compose("config", overrides=["env=hopper", f"algo={algo}", "seed=0",
+        cfg = compose("config", overrides=["env=hopper", f"algo={algo}", "seed=0", "compile=false",
                                            "stop_at_frames=4096", "logger=none"])  # fmt: skip
     Trainer(cfg, tmp_path).run(progress=False)
     with open(tmp_path / "metrics.csv") as f:

@@ -30,9 +30,14 @@ SMALL = ["ppo.frames_per_batch=256", "ppo.minibatch_size=64", "ppo.epochs=2", "p
 TIMING = {"fps", "time_s", "collect_s", "prepare_s", "update_s", "eval_s"}
 
 
+# the suite's runs are eager: compile=null would compile each tiny run's step (10-40 s
+# apiece); tests/test_step.py checks the compiled step against the eager one
+EAGER = ["compile=false"]
+
+
 def cfg_for(*overrides):
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
-        return compose("config", overrides=list(overrides))
+        return compose("config", overrides=[*EAGER, *overrides])
 
 
 def rows(path):
@@ -118,7 +123,7 @@ def _one_update(trainer, batch, poison=None):
 def test_a_nan_in_one_seed_does_not_touch_the_others(tmp_path):
     cfg = cfg_for("env=hopper", "algo=trgppo", "total_frames=512", "num_seeds=3", *SMALL)
     trainer = Trainer(cfg, tmp_path)
-    batch = trainer._seed_major(next(iter(trainer.collector)))
+    batch = trainer.seed_major(next(iter(trainer.collector)))
     start = copy.deepcopy(
         (
             trainer.loss.state_dict(),
@@ -214,7 +219,7 @@ def test_num_seeds_settings_it_cannot_run_are_refused_by_name(tmp_path, override
 def test_a_batched_run_resumes_after_sigkill_without_duplicated_rows(tmp_path):
     overrides = ["env=hopper", "total_frames=10240", "checkpoint_every=512", "num_seeds=2",
                  "eval.every=0", *SMALL]  # fmt: skip
-    cmd = [sys.executable, str(ROOT / "examples" / "train.py"), f"hydra.run.dir={tmp_path}",
+    cmd = [sys.executable, str(ROOT / "examples" / "train.py"), *EAGER, f"hydra.run.dir={tmp_path}",
            *overrides]  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120

@@ -18,7 +18,7 @@ from hydra.errors import ConfigCompositionException
 
 from torchrl_trgppo.experiments import trainer as trainer_module
 from torchrl_trgppo.experiments.cli import register_configs
-from torchrl_trgppo.experiments.config import CONFIG_DIR, ConfigError, ConfigWarning
+from torchrl_trgppo.experiments.config import CONFIG_DIR, ConfigError, ConfigWarning, compile_step
 from torchrl_trgppo.experiments.report import report
 from torchrl_trgppo.experiments.trainer import Trainer
 
@@ -29,13 +29,18 @@ TINY = ["env=cartpole", "ppo.frames_per_batch=256", "ppo.minibatch_size=64", "pp
         "progress=false", "logger=none"]  # fmt: skip
 
 
+# the suite's runs are eager: compile=null would compile each tiny run's step (10-40 s
+# apiece); tests/test_step.py checks the compiled step against the eager one
+EAGER = ["compile=false"]
+
+
 def cfg_for(*overrides):
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
-        return compose("config", overrides=list(overrides))
+        return compose("config", overrides=[*EAGER, *overrides])
 
 
 def run_cli(run_dir, *overrides, timeout=120):
-    cmd = [sys.executable, str(ROOT / "examples" / "train.py"), f"hydra.run.dir={run_dir}",
+    cmd = [sys.executable, str(ROOT / "examples" / "train.py"), *EAGER, f"hydra.run.dir={run_dir}",
            *overrides]  # fmt: skip
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
 
@@ -241,7 +246,7 @@ def test_a_diverged_run_stops_fails_and_is_left_out_of_the_report(tmp_path):
 
 def test_a_non_finite_parameter_is_named_with_its_seed(tmp_path):
     trainer = Trainer(cfg_for(*TINY, "total_frames=512", "num_seeds=2"), tmp_path)
-    data = trainer.prepare(trainer._seed_major(next(iter(trainer.collector))))
+    data = trainer.prepare(trainer.seed_major(next(iter(trainer.collector))))
     losses, grad_norm = trainer.update(data)
     assert trainer.check_finite(data, losses, grad_norm) is None
     name, p = next(iter(trainer.loss.named_parameters()))
@@ -253,11 +258,24 @@ def test_a_non_finite_parameter_is_named_with_its_seed(tmp_path):
     trainer.collector.shutdown()
 
 
-def test_compile_is_refused_by_name_where_it_fails(tmp_path):
-    with pytest.raises(ConfigError, match=r"compile=true is for the TRGPPO algorithms.*algo=ppo"):
-        Trainer(cfg_for("algo=ppo", "compile=true"), tmp_path)
-    with pytest.raises(ConfigError, match=r"compile=true .*KLPENPPOLoss"):
+def test_compile_is_refused_by_name_where_it_fails(tmp_path, monkeypatch):
+    with pytest.raises(ConfigError, match=r"compile=true cannot compile algo=ppo_penalty.*beta"):
         Trainer(cfg_for("algo=ppo_penalty", "compile=true"), tmp_path)
+    monkeypatch.setenv("CXX", "no-such-compiler")
+    with pytest.raises(ConfigError, match=r"compile=true needs a C\+\+ compiler.*no-such-compiler"):
+        Trainer(cfg_for("compile=true"), tmp_path)
+
+
+def test_compile_null_compiles_where_it_works(monkeypatch):
+    """The default: every algorithm's step compiles but the KL penalty's, and none on a
+    machine without a C++ compiler; compile=false is eager everywhere."""
+    with_compiler = shutil.which("g++") is not None
+    for algo in ("trgppo", "trgppo_paper", "ppo", "ppo_entropy"):
+        assert compile_step(cfg_for(f"algo={algo}", "compile=null")) is with_compiler
+        assert compile_step(cfg_for(f"algo={algo}", "compile=false")) is False
+    assert compile_step(cfg_for("algo=ppo_penalty", "compile=null")) is False
+    monkeypatch.setenv("CXX", "no-such-compiler")
+    assert compile_step(cfg_for("algo=trgppo", "compile=null")) is False
 
 
 @pytest.mark.slow

@@ -30,9 +30,14 @@ TIMING = {"fps", "time_s", "collect_s", "prepare_s", "update_s", "eval_s"}
 SMALL = ["ppo.frames_per_batch=256", "ppo.minibatch_size=64", "ppo.epochs=2", "progress=false"]
 
 
+# the suite's runs are eager: compile=null would compile each tiny run's step (10-40 s
+# apiece); tests/test_step.py checks the compiled step against the eager one
+EAGER = ["compile=false"]
+
+
 def cfg_for(*overrides):
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
-        return compose("config", overrides=list(overrides))
+        return compose("config", overrides=[*EAGER, *overrides])
 
 
 def rows(path):
@@ -44,6 +49,7 @@ def run_cli(run_dir, *overrides, timeout=240):
     cmd = [
         sys.executable,
         str(ROOT / "examples" / "train.py"),
+        *EAGER,
         f"hydra.run.dir={run_dir}",
         *overrides,
     ]
@@ -257,6 +263,7 @@ def test_sigkill_and_resume_lose_at_most_one_interval(tmp_path):
     cmd = [
         sys.executable,
         str(ROOT / "examples" / "train.py"),
+        *EAGER,
         f"hydra.run.dir={tmp_path}",
         *overrides,
     ]
@@ -410,7 +417,7 @@ def test_a_checkpoint_knows_its_run(tmp_path):
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_sigint_and_sigterm_checkpoint_and_stop_cleanly(tmp_path, signum):
     overrides = ["env=hopper", "total_frames=20480", "checkpoint_every=10240", *SMALL]
-    cmd = [sys.executable, str(ROOT / "examples" / "train.py"), f"hydra.run.dir={tmp_path}",
+    cmd = [sys.executable, str(ROOT / "examples" / "train.py"), *EAGER, f"hydra.run.dir={tmp_path}",
            *overrides]  # fmt: skip
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     metrics = tmp_path / "metrics.csv"

@@ -13,8 +13,11 @@ import difflib
 import functools
 import math
 import os
+import shutil
 import warnings
 from pathlib import Path
+
+import torch
 
 from torchrl_trgppo.kl2clip import DELTA_SIDES, GAUSSIAN_METHODS, max_gaussian_delta
 
@@ -25,6 +28,7 @@ __all__ = [
     "ConfigError",
     "ConfigWarning",
     "bounds_settings",
+    "compile_step",
     "frames_note",
     "num_seeds",
     "planned_frames",
@@ -329,13 +333,7 @@ def validate_config(cfg, run_dir: Path | None = None) -> None:
             f"logger.backend must be one of {LOGGER_BACKENDS}, got {logger.backend!r} "
             f"(or pick a file: logger=csv, tensorboard, wandb, none)."
         )
-    if bool(cfg.get("compile", False)) and algo.loss != "trgppo":
-        raise ConfigError(
-            f"compile=true is for the TRGPPO algorithms (algo.loss=trgppo); "
-            f"algo={algo.name} (algo.loss={algo.loss}) fails inside torch.compile with "
-            f"TorchRL 0.15's {'KLPENPPOLoss' if algo.loss == 'kl_penalty' else 'ClipPPOLoss'} "
-            f"here (AOTAutograd's output aliasing, inductor): run it with compile=false."
-        )
+    compile_step(cfg)  # compile=true where it cannot work: refused by name
     if algo.loss == "trgppo" and algo.delta != "auto" and cfg.env.kind != "atari":
         _check_gaussian_delta(float(algo.delta), str(algo.method), str(cfg.env.id))
     _warn_threads(int(cfg.threads))
@@ -386,6 +384,44 @@ def _warn_threads(threads: int) -> None:
             ConfigWarning,
             stacklevel=3,
         )
+
+
+def compile_step(cfg) -> bool:
+    """Whether the update's minibatch step runs as one compiled graph
+    (:class:`~torchrl_trgppo.experiments.step.MinibatchStep`).
+
+    ``compile: null`` (the default) compiles wherever it works: every algorithm but the
+    KL penalty, on a machine with a C++ compiler (inductor builds its CPU kernels with
+    it) and vectorised CPU kernels; elsewhere it runs eagerly. ``true`` compiles and is
+    refused by name where it cannot; ``false`` runs eagerly.
+    """
+    wanted = cfg.get("compile", None)
+    if wanted is False:
+        return False
+    penalty = cfg.algo.loss == "kl_penalty"
+    cxx = os.environ.get("CXX", "g++")
+    no_compiler = shutil.which(cxx) is None
+    scalar_cpu = torch.backends.cpu.get_cpu_capability() == "DEFAULT"
+    if wanted is None:
+        return not (penalty or no_compiler or scalar_cpu)
+    if penalty:
+        raise ConfigError(
+            f"compile=true cannot compile algo={cfg.algo.name}: TorchRL's KLPENPPOLoss "
+            f"adapts its beta in place inside the loss, which torch.func's gradient cannot "
+            f"trace. Run it with compile=false (or leave compile unset: it compiles where "
+            f"it works)."
+        )
+    if no_compiler:
+        raise ConfigError(
+            f"compile=true needs a C++ compiler for inductor's CPU kernels: {cxx!r} (the CXX "
+            f"environment variable, else g++) is not on PATH. Install one or set compile=false."
+        )
+    if scalar_cpu:
+        raise ConfigError(
+            "compile=true cannot build inductor's kernels with torch's scalar CPU kernels "
+            "(ATEN_CPU_CAPABILITY=default): set compile=false or unset ATEN_CPU_CAPABILITY."
+        )
+    return True
 
 
 def planned_frames(cfg) -> int:

@@ -150,7 +150,7 @@ class TrainConfig:
     resume: bool = False
     checkpoint_every: int = 102_400
     threads: int = 1
-    compile: bool = False
+    compile: bool | None = None
     progress: bool = True
     collector: CollectorConfig = field(default_factory=CollectorConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)

@@ -2,8 +2,9 @@
 
 TorchRL's losses pool their logged statistics over the whole minibatch and adapt one KL
 penalty; with ``num_seeds`` independent runs stacked in one batch these keep each seed's
-own: its clip fraction (:class:`PerSeedClipFraction`), its beta
-(:class:`SeedKLPENPPOLoss`) and its gradient clipping (:func:`clip_grad_norm_per_seed_`).
+own: its clip fraction (:class:`PerSeedClipFraction`) and its beta
+(:class:`SeedKLPENPPOLoss`); its gradient clipping is
+:func:`~torchrl_trgppo.experiments.step.clip_grad_norm_per_seed_`.
 With one seed each is the TorchRL loss it extends.
 """
 
@@ -21,7 +22,6 @@ __all__ = [
     "SeedClipPPOLoss",
     "SeedKLPENPPOLoss",
     "SeedTRGClipPPOLoss",
-    "clip_grad_norm_per_seed_",
     "clip_value_as_number",
 ]
 
@@ -142,22 +142,3 @@ class SeedKLPENPPOLoss(KLPENPPOLoss):
         after the update, ``[N]``; a no-op under ``beta_update="minibatch"``."""
         if self.beta_update == "iteration":
             self.beta.data.copy_(self._step(self.beta, mean_kl.to(self.beta)))
-
-
-def clip_grad_norm_per_seed_(params: list[torch.Tensor], max_norm: float) -> torch.Tensor:
-    """``torch.nn.utils.clip_grad_norm_`` for each seed of stacked parameters on its own.
-
-    Every parameter carries the seed dimension first; seed ``k``'s gradients are scaled by
-    ``min(1, max_norm / (|g_k| + 1e-6))`` with ``|g_k|`` the norm over its own gradients
-    only, so one seed's huge gradient leaves the others' untouched.
-
-    Returns:
-        ``[N]``, each seed's gradient norm before clipping.
-    """
-    grads = [p.grad for p in params if p.grad is not None]
-    n = grads[0].shape[0]
-    norms = torch.stack([torch.linalg.vector_norm(g.reshape(n, -1), dim=1) for g in grads])
-    total = torch.linalg.vector_norm(norms, dim=0)
-    coef = (max_norm / (total + 1e-6)).clamp(max=1.0)
-    torch._foreach_mul_(grads, [coef.reshape(n, *([1] * (g.ndim - 1))) for g in grads])
-    return total

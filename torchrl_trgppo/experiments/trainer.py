@@ -26,7 +26,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
 
 from torchrl_trgppo import policy_kl
 from torchrl_trgppo.bounds import bound_statistics, old_distribution
@@ -41,6 +40,7 @@ from torchrl_trgppo.experiments.checkpoint import (
 )
 from torchrl_trgppo.experiments.config import (
     ConfigError,
+    compile_step,
     num_seeds,
     planned_frames,
     validate_config,
@@ -51,11 +51,8 @@ from torchrl_trgppo.experiments.metrics import (
     iteration_rows,
     write_summary,
 )
-from torchrl_trgppo.experiments.seed_losses import (
-    PerSeedClipFraction,
-    SeedKLPENPPOLoss,
-    clip_grad_norm_per_seed_,
-)
+from torchrl_trgppo.experiments.seed_losses import SeedKLPENPPOLoss
+from torchrl_trgppo.experiments.step import MinibatchStep, clip_grad_norm_per_seed_
 from torchrl_trgppo.kl2clip import log_epsilon_sides
 
 # METRIC_FIELDS and clip_grad_norm_per_seed_ are imported from here by earlier code
@@ -103,8 +100,9 @@ class Trainer:
         parts = build(cfg, self.run_dir)
         for part in dataclasses.fields(parts):
             setattr(self, part.name, getattr(parts, part.name))
-        self.loss_fn = torch.compile(self.loss) if bool(cfg.compile) else self.loss
-        self.params = list(self.loss.parameters())
+        self.step = MinibatchStep(self.loss, self.optim, n, float(cfg.ppo.max_grad_norm),
+                                  compile=compile_step(cfg))  # fmt: skip
+        self.params = self.step.params
         ev = cfg.get("eval", None)
         self.eval_every = int(ev.every) if ev is not None else 0
         self._loss_keys = None
@@ -133,7 +131,7 @@ class Trainer:
                 while self.frames < end and not stop.requested and self.divergence is None:
                     t0 = time.perf_counter()
                     lr = self._set_lr()
-                    batch = self._seed_major(next(batches))  # collect
+                    batch = self.seed_major(next(batches))  # collect
                     t1 = time.perf_counter()
                     data = self.prepare(batch)  # GAE, bounds, advantages
                     old_dist = old_distribution(self.actor, data)
@@ -222,7 +220,7 @@ class Trainer:
             group["lr"] = lr
         return lr
 
-    def _seed_major(self, batch):
+    def seed_major(self, batch):
         """A collected batch as ``[seed, env, time]``."""
         return batch.reshape(self.num_seeds, -1, batch.shape[-1])
 
@@ -247,8 +245,9 @@ class Trainer:
             batch.set("advantage", (adv - mean) / (std + 1e-8))
         return batch.reshape(self.num_seeds, -1)
 
-    def _loss_inputs(self, data):
-        # only what the loss reads: every extra entry costs in each minibatch's TensorDict ops
+    def loss_inputs(self, data):
+        """The entries of a prepared batch that the loss reads: every other entry would
+        cost in each minibatch's TensorDict operations."""
         if self._loss_keys is None:
             tk = self.loss.tensor_keys
             wanted = [*self.loss.in_keys, tk.advantage, tk.value_target, tk.value]
@@ -268,40 +267,20 @@ class Trainer:
         Each seed's loss is the mean over its own samples; their sum is differentiated, so
         seed ``k``'s gradient is exactly its solo gradient. Gradients are clipped per seed.
         """
-        ppo = self.cfg.ppo
-        mb, n = int(ppo.minibatch_size), self.num_seeds
-        inputs = self._loss_inputs(data)
+        mb, n = int(self.cfg.ppo.minibatch_size), self.num_seeds
+        inputs = self.loss_inputs(data)
         for k, buffer in enumerate(self.buffers):
             buffer.empty()
             buffer.extend(inputs[k])
-        keys = ("loss_objective", "loss_critic", "loss_entropy", "clip_fraction")
-        acc = {k: [] for k in keys}
+        acc = {k: [] for k in ("loss_objective", "loss_critic", "loss_entropy", "clip_fraction")}
         norms = []
-        max_norm = float(ppo.max_grad_norm)
-        for _ in range(int(ppo.epochs)):
+        for _ in range(int(self.cfg.ppo.epochs)):
             epoch = torch.stack([buffer.sample() for buffer in self.buffers])
             for start in range(0, self.frames_per_batch, mb):
-                out = self.loss_fn(epoch[:, start : start + mb])
-                per_seed = {
-                    k: v.reshape(n, -1).mean(-1) if v.ndim else v.expand(n)
-                    for k, v in out.items()
-                    if k.startswith("loss_")
-                }
-                total = sum(v.sum() for v in per_seed.values())
-                self.optim.zero_grad(set_to_none=True)
-                total.backward()
-                if n == 1:  # the solo run, exactly as before
-                    norm = nn.utils.clip_grad_norm_(self.params, max_norm, foreach=True)
-                else:
-                    norm = clip_grad_norm_per_seed_(self.params, max_norm)
-                norms.append(norm.detach().reshape(-1).expand(n))
-                self.optim.step()
-                for k, v in per_seed.items():
-                    acc[k].append(v.detach())
-                if isinstance(self.loss, PerSeedClipFraction):
-                    acc["clip_fraction"].append(out["seed_clip_fraction"].detach())
-                elif "clip_fraction" in out.keys():
-                    acc["clip_fraction"].append(out["clip_fraction"].detach().expand(n))
+                means, norm = self.step(epoch[:, start : start + mb])  # loss, clip, Adam
+                norms.append(norm)
+                for k, v in means.items():
+                    acc[k].append(v)
         nan = torch.full((n,), math.nan)
         self._computed = {k for k, v in acc.items() if v}
         # the largest gradient norm (before clipping) of the iteration, per seed

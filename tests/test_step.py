@@ -1,0 +1,79 @@
+"""The update's minibatch step: one compiled graph computes the eager step."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from torchrl_trgppo.experiments.cli import register_configs
+from torchrl_trgppo.experiments.config import CONFIG_DIR
+from torchrl_trgppo.experiments.step import MinibatchStep, clipped_per_seed
+from torchrl_trgppo.experiments.trainer import Trainer
+
+register_configs()  # configs/' schema in Hydra's ConfigStore, as the app has it
+
+SMALL = ["ppo.frames_per_batch=256", "ppo.minibatch_size=64", "ppo.epochs=2", "progress=false",
+         "logger=none", "eval.every=0", "total_frames=512", "compile=false"]  # fmt: skip
+
+
+def trainer_for(tmp_path, *overrides):
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
+        return Trainer(compose("config", overrides=[*SMALL, *overrides]), tmp_path)
+
+
+def test_clipping_out_of_place_is_clip_grad_norm_for_one_seed():
+    torch.manual_seed(0)
+    grads = [torch.randn(1, 4, 5), torch.randn(1, 1, 5) * 3]
+    params = [torch.nn.Parameter(torch.zeros_like(g)) for g in grads]
+    for p, g in zip(params, grads):
+        p.grad = g.clone()
+    norm = torch.nn.utils.clip_grad_norm_(params, 0.5, foreach=True)
+    total, scaled = clipped_per_seed(grads, 0.5, 1)
+    torch.testing.assert_close(total, norm.reshape(1))
+    for p, s in zip(params, scaled):
+        torch.testing.assert_close(p.grad, s)
+
+
+@pytest.mark.compile
+@pytest.mark.parametrize("extra", [["env=hopper"], ["env=cartpole", "num_seeds=2"]])
+def test_the_compiled_step_is_the_eager_step(tmp_path, extra):
+    """From the same parameters and Adam state, a run of compiled steps (an annealed
+    learning rate included, so a tensor, not a recompilation) ends where the eager steps
+    end, to float32 rounding (inductor fuses the arithmetic)."""
+    trainer = trainer_for(tmp_path, *extra)
+    n = trainer.num_seeds
+    data = trainer.prepare(trainer.seed_major(next(iter(trainer.collector))))
+    trainer.collector.shutdown()
+    inputs = trainer.loss_inputs(data)
+    steps = {}
+    for compiled in (False, True):
+        loss = copy.deepcopy(trainer.loss)
+        optim = torch.optim.Adam(loss.parameters(), lr=3e-4, eps=1e-5, fused=True)
+        steps[compiled] = MinibatchStep(loss, optim, n, 0.5, compile=compiled)
+    for i in range(6):
+        minibatch = inputs[:, 64 * (i % 4) : 64 * (i % 4 + 1)]
+        outs = {}
+        for compiled, step in steps.items():
+            step.optim.param_groups[0]["lr"] = 3e-4 * (1 - i / 6)
+            outs[compiled] = step(minibatch)
+        (eager, eager_norm), (graph, graph_norm) = outs[False], outs[True]
+        assert eager.keys() == graph.keys() >= {"loss_objective", "loss_critic", "clip_fraction"}
+        for k in eager:
+            assert eager[k].shape == graph[k].shape == (n,)
+            torch.testing.assert_close(graph[k], eager[k], rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(graph_norm, eager_norm, rtol=1e-5, atol=1e-6)
+    for a, b in zip(steps[False].params, steps[True].params):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
+    for a, b in zip(steps[False].params, steps[True].params):  # the same Adam state
+        sa, sb = steps[False].optim.state[a], steps[True].optim.state[b]
+        assert float(sa["step"]) == float(sb["step"]) == 6
+        torch.testing.assert_close(sb["exp_avg_sq"], sa["exp_avg_sq"], rtol=1e-4, atol=1e-10)
+
+
+def test_compile_needs_one_adam_group():
+    net = torch.nn.Linear(2, 2)
+    with pytest.raises(TypeError, match=r"compile=true steps a torch\.optim\.Adam"):
+        MinibatchStep(net, torch.optim.SGD(net.parameters(), lr=0.1), 1, 0.5, compile=True)
