@@ -5,12 +5,14 @@ and environment creation included), interleaved over ``--repeats`` rounds:
 
 * Stable-Baselines3 PPO with the same settings (2048 steps, 10 epochs, minibatches of
   64, Adam 3e-4, gamma 0.99, GAE 0.95, eps 0.2, 64-64 tanh MLPs, VecNormalize);
-* this project's PPO (``examples/train.py algo=ppo``);
-* this project's TRGPPO (``examples/train.py algo=trgppo``);
-* the same TRGPPO with ``compile=true`` (its warm-up included; inductor's on-disk cache,
-  filled by the first round, serves the later ones).
+* this project's PPO (``examples/train.py algo=ppo``) and TRGPPO (``algo=trgppo``) with
+  README's defaults: the minibatch step compiled (its warm-up included; inductor's on-disk
+  cache, filled by the first round, serves the later ones), an evaluation episode after
+  every update;
+* the same TRGPPO eager (``compile=false``) and without the evaluation
+  (``eval.every=0``).
 
-Prints frames/s of each and the ratios TRGPPO/SB3, TRGPPO compiled/eager and TRGPPO/PPO.
+Prints frames/s of each and the ratios TRGPPO/SB3, TRGPPO/eager and TRGPPO/PPO.
 One environment, as in the paper and SB3's default. Needs ``pip install -e ".[bench]"``.
 
     python benchmarks/bench_throughput.py --frames 204800 --repeats 2
@@ -58,15 +60,22 @@ def timed(cmd) -> float:
     return elapsed
 
 
+#: each of our runs: its settings over README's defaults (the step compiled: compile unset)
+OURS = {
+    "ppo": ["algo=ppo"],
+    "trgppo": ["algo=trgppo"],
+    "trgppo_eager": ["algo=trgppo", "compile=false"],
+    "trgppo_no_eval": ["algo=trgppo", "eval.every=0"],
+}
+
+
 def ours(name: str, frames: int, workdir: str) -> list[str]:
-    algo = name.removesuffix("_compiled")
     return [
         sys.executable,
         str(ROOT / "examples" / "train.py"),
         "env=halfcheetah",
-        f"algo={algo}",
+        *OURS[name],
         f"total_frames={frames}",
-        f"compile={name.endswith('_compiled')}",
         "progress=false",
         "logger=none",
         f"hydra.run.dir={workdir}/{name}",
@@ -81,7 +90,7 @@ def main():
     args = parser.parse_args()
     if args.quick:
         args.frames, args.repeats = 2048, 1
-    times = {"sb3": [], "ppo": [], "trgppo": [], "trgppo_compiled": []}
+    times = {name: [] for name in ("sb3", *OURS)}
     with tempfile.TemporaryDirectory() as workdir:
         for r in range(args.repeats):
             for name in times:
@@ -96,9 +105,10 @@ def main():
     print(f"\nHalfCheetah-v5, {args.frames} frames, whole runs, median of {args.repeats}:")
     for k, v in fps.items():
         print(f"  {k:15s} {v:7.0f} frames/s")
-    print(f"TRGPPO / SB3 PPO: {fps['trgppo'] / fps['sb3']:.2f}x")
-    print(f"TRGPPO compiled / SB3 PPO: {fps['trgppo_compiled'] / fps['sb3']:.2f}x")
-    print(f"TRGPPO compiled / eager: {fps['trgppo_compiled'] / fps['trgppo']:.2f}x")
+    print(f"TRGPPO / SB3 PPO: {fps['trgppo'] / fps['sb3']:.2f}x (without evaluation "
+          f"{fps['trgppo_no_eval'] / fps['sb3']:.2f}x)")  # fmt: skip
+    print(f"TRGPPO / TRGPPO eager (compile=false): {fps['trgppo'] / fps['trgppo_eager']:.2f}x")
+    print(f"TRGPPO eager / SB3 PPO: {fps['trgppo_eager'] / fps['sb3']:.2f}x")
     print(f"our PPO / SB3 PPO: {fps['ppo'] / fps['sb3']:.2f}x")
     print(f"TRGPPO cost over our PPO: {fps['ppo'] / fps['trgppo'] - 1:+.1%}")
 

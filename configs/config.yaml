@@ -19,8 +19,8 @@ stop_at_frames: null    # end early with a checkpoint; schedules still follow to
 resume: false           # continue the run in hydra.run.dir from its checkpoint
 checkpoint_every: 102400  # frames (a multiple of the batch keeps the interval exact)
 threads: 1              # torch threads; 1 is as fast for 64-unit MLPs and lets 2 runs share 2 cores
-compile: null            # the update's minibatch step as one compiled graph: null where it works (all but
-                         # ppo_penalty; needs a C++ compiler), true, or false (eager; see README)
+compile: null           # the update's minibatch step as one compiled graph: null for the TRGPPO algorithms
+                        # (with a C++ compiler; the PPO baselines eager), true, or false (eager; see README)
 progress: true          # tqdm progress bar
 
 collector:

@@ -261,19 +261,22 @@ def test_a_non_finite_parameter_is_named_with_its_seed(tmp_path):
 def test_compile_is_refused_by_name_where_it_fails(tmp_path, monkeypatch):
     with pytest.raises(ConfigError, match=r"compile=true cannot compile algo=ppo_penalty.*beta"):
         Trainer(cfg_for("algo=ppo_penalty", "compile=true"), tmp_path)
+    with pytest.raises(ConfigError, match=r"compile=true is for the TRGPPO .*algo=ppo's"):
+        Trainer(cfg_for("algo=ppo", "compile=true"), tmp_path)
     monkeypatch.setenv("CXX", "no-such-compiler")
     with pytest.raises(ConfigError, match=r"compile=true needs a C\+\+ compiler.*no-such-compiler"):
         Trainer(cfg_for("compile=true"), tmp_path)
 
 
-def test_compile_null_compiles_where_it_works(monkeypatch):
-    """The default: every algorithm's step compiles but the KL penalty's, and none on a
-    machine without a C++ compiler; compile=false is eager everywhere."""
+def test_compile_null_compiles_the_trgppo_step_where_it_works(monkeypatch):
+    """The default: the TRGPPO algorithms' step compiles, the baselines' runs eagerly, and
+    none compiles on a machine without a C++ compiler; compile=false is eager everywhere."""
     with_compiler = shutil.which("g++") is not None
-    for algo in ("trgppo", "trgppo_paper", "ppo", "ppo_entropy"):
+    for algo in ("trgppo", "trgppo_paper", "trgppo_isotropic"):
         assert compile_step(cfg_for(f"algo={algo}", "compile=null")) is with_compiler
         assert compile_step(cfg_for(f"algo={algo}", "compile=false")) is False
-    assert compile_step(cfg_for("algo=ppo_penalty", "compile=null")) is False
+    for algo in ("ppo", "ppo_entropy", "ppo_penalty"):
+        assert compile_step(cfg_for(f"algo={algo}", "compile=null")) is False
     monkeypatch.setenv("CXX", "no-such-compiler")
     assert compile_step(cfg_for("algo=trgppo", "compile=null")) is False
 

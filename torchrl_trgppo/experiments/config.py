@@ -390,26 +390,32 @@ def compile_step(cfg) -> bool:
     """Whether the update's minibatch step runs as one compiled graph
     (:class:`~torchrl_trgppo.experiments.step.MinibatchStep`).
 
-    ``compile: null`` (the default) compiles wherever it works: every algorithm but the
-    KL penalty, on a machine with a C++ compiler (inductor builds its CPU kernels with
-    it) and vectorised CPU kernels; elsewhere it runs eagerly. ``true`` compiles and is
-    refused by name where it cannot; ``false`` runs eagerly.
+    ``compile: null`` (the default) compiles the TRGPPO algorithms' step on a machine with
+    a C++ compiler (inductor builds its CPU kernels with it) and vectorised CPU kernels,
+    and runs it eagerly elsewhere and for the PPO baselines; ``true`` compiles and is
+    refused by name where it cannot or where it would be slower; ``false`` runs eagerly.
     """
     wanted = cfg.get("compile", None)
     if wanted is False:
         return False
-    penalty = cfg.algo.loss == "kl_penalty"
+    loss = cfg.algo.loss
     cxx = os.environ.get("CXX", "g++")
     no_compiler = shutil.which(cxx) is None
     scalar_cpu = torch.backends.cpu.get_cpu_capability() == "DEFAULT"
     if wanted is None:
-        return not (penalty or no_compiler or scalar_cpu)
-    if penalty:
+        return loss == "trgppo" and not (no_compiler or scalar_cpu)
+    if loss == "kl_penalty":
         raise ConfigError(
             f"compile=true cannot compile algo={cfg.algo.name}: TorchRL's KLPENPPOLoss "
             f"adapts its beta in place inside the loss, which torch.func's gradient cannot "
-            f"trace. Run it with compile=false (or leave compile unset: it compiles where "
-            f"it works)."
+            f"trace. Run it with compile=false (or leave compile unset)."
+        )
+    if loss != "trgppo":
+        raise ConfigError(
+            f"compile=true is for the TRGPPO algorithms (algo.loss=trgppo): algo={cfg.algo.name}'s "
+            f"ClipPPOLoss breaks the graph in TorchRL 0.15 (its _clip_bounds property), so its "
+            f"compiled step is slower than the eager one. Run it with compile=false (or leave "
+            f"compile unset)."
         )
     if no_compiler:
         raise ConfigError(

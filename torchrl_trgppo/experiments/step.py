@@ -108,9 +108,15 @@ class MinibatchStep:
             if type(optim) is not torch.optim.Adam or len(groups) != 1 or groups[0]["amsgrad"]:
                 raise TypeError("compile=true steps a torch.optim.Adam (amsgrad=False) with "
                                 f"one parameter group, got {optim!r}.")  # fmt: skip
+            # Adam's constants of the run, read once: the graph reads no param_groups
+            # entry, whose values it would guard (and recompile on when they change)
+            group = groups[0]
+            self.adam_settings = {"beta1": group["betas"][0], "beta2": group["betas"][1],
+                                  "weight_decay": group["weight_decay"], "eps": group["eps"],
+                                  "maximize": group["maximize"]}  # fmt: skip
             # a tensor learning rate: the annealed value changes every iteration without
             # a recompilation (a Python float is a constant of the graph)
-            self.lr = torch.tensor(float(optim.param_groups[0]["lr"]))
+            self.lr = torch.tensor(float(group["lr"]))
             self.gradients = grad_and_value(self._total_loss, has_aux=True)
             self.graph = torch.compile(self._graph_step)
 
@@ -118,8 +124,11 @@ class MinibatchStep:
         if self.graph is None or not self.optim.state:  # Adam makes its state in step()
             return self._eager_step(minibatch)
         self.lr.fill_(self.optim.param_groups[0]["lr"])
+        # the optimizer's state tensors, looked up each call (a load_state_dict replaces them)
+        states = [self.optim.state[p] for p in self.params]
+        moments = [[s[k] for s in states] for k in ("exp_avg", "exp_avg_sq", "step")]
         with torch.no_grad():  # torch.func's gradient ignores an outer no_grad
-            return self.graph(minibatch)
+            return self.graph(minibatch, *moments)
 
     def _eager_step(self, minibatch):
         out = self.loss(minibatch)
@@ -141,17 +150,12 @@ class MinibatchStep:
         total = sum(v.sum() for k, v in means.items() if k.startswith("loss_"))
         return total, means
 
-    def _graph_step(self, minibatch):
+    def _graph_step(self, minibatch, exp_avgs, exp_avg_sqs, steps):
         grads, (_, means) = self.gradients(dict(zip(self.names, self.params)), minibatch)
         norm, grads = clipped_per_seed([grads[k] for k in self.names], self.max_norm,
                                        self.num_seeds)  # fmt: skip
-        group = self.optim.param_groups[0]
-        states = [self.optim.state[p] for p in self.params]
-        adam(self.params, grads, [s["exp_avg"] for s in states],
-             [s["exp_avg_sq"] for s in states], [], [s["step"] for s in states],
-             foreach=False, capturable=False, amsgrad=False, beta1=group["betas"][0],
-             beta2=group["betas"][1], lr=self.lr, weight_decay=group["weight_decay"],
-             eps=group["eps"], maximize=group["maximize"])  # fmt: skip
+        adam(self.params, grads, exp_avgs, exp_avg_sqs, [], steps, foreach=False,
+             capturable=False, amsgrad=False, lr=self.lr, **self.adam_settings)  # fmt: skip
         return means, norm
 
 
