@@ -1,7 +1,8 @@
 """Seeds batched in one process against one seed per process, on HalfCheetah-v5.
 
-Runs, each a fresh process timed from start to exit (imports and environment creation
-included), one thread each, interleaved over ``--repeats`` rounds:
+Runs, each a fresh process timed from start to exit (imports, environment creation and
+the update's compilation included), one thread each, README's defaults (an evaluation
+episode after every update), interleaved over ``--repeats`` rounds:
 
 * ``examples/train.py num_seeds=1`` (one seed, the solo run);
 * ``examples/train.py num_seeds=N`` (``--seeds``, default 10, stacked in one process);
@@ -9,10 +10,11 @@ included), one thread each, interleaved over ``--repeats`` rounds:
   seed, one torch thread, when stable-baselines3 is installed (``pip install -e ".[bench]"``).
 
 Prints the aggregate frames/s of each, the ratio batched / solo (the issue's target: at
-least 4x, bar 3x) and solo / SB3. Then, from the batched run's ``metrics.csv``, where
-its time goes (collection, preparation: GAE and bounds, update), and a collection-only
-comparison of this project's ``GymCollector`` against TorchRL's ``Collector`` over a
-``SerialEnv`` of the same N environments, with the same stacked actor.
+least 4x, bar 3x), solo / SB3 and batched / SB3 (bar 6x). Then, from the batched run's
+``metrics.csv``, where its time goes (collection, preparation: GAE and bounds, update,
+evaluation), and a collection-only comparison of this project's ``GymCollector``
+against TorchRL's ``Collector`` over a ``SerialEnv`` of the same N environments, with the
+same stacked actor.
 
     python benchmarks/bench_seeds.py --frames 40960 --seeds 10 --repeats 2
 
@@ -41,16 +43,17 @@ from bench_throughput import SB3_SCRIPT, timed  # noqa: E402
 def train_cmd(algo: str, frames: int, seeds: int, run_dir: Path, extra: tuple = ()) -> list[str]:
     return [sys.executable, str(ROOT / "examples" / "train.py"), "env=halfcheetah",
             f"algo={algo}", f"total_frames={frames}", f"num_seeds={seeds}", "threads=1",
-            "logger=none", "progress=false", "eval.every=0",
-            f"hydra.run.dir={run_dir}", *extra]  # fmt: skip
+            "logger=none", "progress=false", f"hydra.run.dir={run_dir}",
+            *extra]  # fmt: skip
 
 
 def time_split(run_dir: Path) -> dict[str, float]:
     with open(run_dir / "metrics.csv") as f:
         rows = list(csv.DictReader(f))
-    # from iteration 2 on (the first carries the tracing); the rest of each iteration is
-    # the policy statistics, evaluation, logging and checkpoints
-    split = {k: sum(float(r[k]) for r in rows[1:]) for k in ("collect_s", "prepare_s", "update_s")}
+    # from iteration 2 on (the first carries the tracing and the compilation); the rest of
+    # each iteration is the policy statistics, logging and checkpoints
+    split = {k: sum(float(r[k]) for r in rows[1:])
+             for k in ("collect_s", "prepare_s", "update_s", "eval_s")}  # fmt: skip
     split["other_s"] = float(rows[-1]["time_s"]) - float(rows[0]["time_s"]) - sum(split.values())
     return split
 
@@ -156,7 +159,8 @@ def main() -> None:
           f"(target >= 4, bar 3) |")  # fmt: skip
     if sb3:
         print(f"| Stable-Baselines3 PPO, one seed | {fps['sb3']:.0f} | "
-              f"solo / SB3 = {fps['solo'] / fps['sb3']:.2f} (goal 2) |")  # fmt: skip
+              f"solo / SB3 = {fps['solo'] / fps['sb3']:.2f} (goal 2); num_seeds={args.seeds} "
+              f"/ SB3 = {fps['batched'] / fps['sb3']:.2f} (bar 6) |")  # fmt: skip
     for name, sp in ((f"num_seeds={args.seeds}", split), ("one seed", solo_split)):
         total = sum(sp.values())
         parts = ", ".join(f"{k[:-2]} {v / total:.0%}" for k, v in sp.items())

@@ -24,7 +24,22 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictModule, TensorDictModule
 from torchrl.collectors import BaseCollector
 
-__all__ = ["GymCollector", "TorchRLCollector", "make_torchrl_env", "split_actor"]
+__all__ = ["GymCollector", "TorchRLCollector", "make_torchrl_env", "split_actor", "traced"]
+
+
+def traced(module: torch.nn.Module, example: torch.Tensor):
+    """A ``torch.jit.trace`` of ``module`` for inputs shaped like ``example``, sharing its
+    parameters: it runs the same operations without ``nn.Module``'s per-call overhead,
+    about a third of the per-step cost of a 64-unit MLP (``torch.compile`` is slower at one
+    sample: its guards cost more than the call). A network jit cannot trace is returned
+    as it is (it still runs, just slower)."""
+    try:
+        # the trace is of one fixed layout; tensordict's shape check warns about it
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
+            return torch.jit.trace(module, example, check_trace=False)
+    except Exception:
+        return module
 
 
 def split_actor(actor):
@@ -173,20 +188,10 @@ class GymCollector(BaseCollector):
         return (n,) if self.num_seeds is None else (self.num_seeds, n // self.num_seeds)
 
     def _policy_fn(self):
-        # A traced copy of the network shares its parameters and skips nn.Module's
-        # per-call overhead, about a third of the per-step cost of a 64-unit MLP.
         if getattr(self, "_traced", None) is None:
-            module = self._net.module
             obs = torch.from_numpy(self._obs)
             obs = obs.float() if obs.is_floating_point() else obs
-            obs = obs.reshape(*self._lead, *obs.shape[1:])
-            try:
-                # the trace is of one fixed layout; tensordict's shape check warns about it
-                with torch.no_grad(), warnings.catch_warnings():
-                    warnings.simplefilter("ignore", torch.jit.TracerWarning)
-                    self._traced = torch.jit.trace(module, obs, check_trace=False)
-            except Exception:  # a network jit cannot trace still runs, just slower
-                self._traced = module
+            self._traced = traced(self._net.module, obs.reshape(*self._lead, *obs.shape[1:]))
         return self._traced
 
     def _reset(self):

@@ -14,7 +14,7 @@ import math
 import numpy as np
 import torch
 
-from torchrl_trgppo.experiments.collector import split_actor
+from torchrl_trgppo.experiments.collector import split_actor, traced
 from torchrl_trgppo.experiments.envs import EnvSpec, frozen_normalization_view, make_gym_env
 
 __all__ = ["Evaluator"]
@@ -46,6 +46,7 @@ class Evaluator:
         for env, train_env in zip(self.envs, train_envs):
             frozen_normalization_view(env, train_env)
         self.net, _ = split_actor(actor)
+        self.module = None
         self.seeds = list(seeds)
         self.episodes = episodes
         self.discrete = not hasattr(self.envs[0].action_space, "low")
@@ -53,7 +54,6 @@ class Evaluator:
     @torch.no_grad()
     def __call__(self, index: int) -> list[float]:
         """Each seed's mean raw return over the episodes of evaluation ``index``."""
-        module = self.net.module
         n = len(self.envs)
         returns = [[] for _ in range(n)]
         for k in range(self.episodes):
@@ -62,7 +62,9 @@ class Evaluator:
             while any(running):
                 obs_t = torch.from_numpy(np.stack(obs))
                 obs_t = obs_t.float() if obs_t.is_floating_point() else obs_t
-                out = module(obs_t)
+                if self.module is None:  # traced once, for the seeds' stacked observations
+                    self.module = traced(self.net.module, obs_t)
+                out = self.module(obs_t)
                 head = out[0] if isinstance(out, tuple) else out
                 # the mode: loc of the Gaussian, the most likely action of a categorical
                 actions = (head.argmax(-1) if self.discrete else head).numpy()
