@@ -47,8 +47,10 @@ ppo:
   hidden: [64, 64]
 
 eval:
-  # a deterministic episode (the policy's mode) after every `every` updates on an env of
-  # its own with the run's observation statistics: metrics.csv's eval_return. 0: off
+  # deterministic episodes (the policy's mode), side by side, after every `every` updates
+  # on environments of their own with the run's observation statistics: metrics.csv's
+  # eval_return (NaN between evaluations). The protocol sets them: modern every 10th
+  # update, 5 episodes (SB3's EvalCallback); paper after every update, 1 episode. 0: off
   every: 1
   episodes: 1
 

@@ -1,7 +1,9 @@
 """The committed seed-0 MuJoCo runs are reproducible from their command (issue: results).
 
-Re-running ``python examples/train.py env=<env> algo=<algo> seed=0 stop_at_frames=4096``
-gives the first rows of the committed ``results/mujoco/<env>/<algo>/seed0/metrics.csv``.
+Re-running ``python examples/train.py env=<env> algo=<algo> seed=0 stop_at_frames=4096
+compile=false eval.every=1 eval.episodes=1`` (the committed runs are eager and evaluated
+after every update, the defaults of their day) gives the first rows of the committed
+``results/mujoco/<env>/<algo>/seed0/metrics.csv``.
 On the machine that produced them the rows are identical; the tolerance only absorbs
 floating-point differences of another CPU of the same kind.
 """
@@ -31,6 +33,7 @@ def test_committed_seed0_first_rows(tmp_path, path):
     algo = path.parts[-3]
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):
         cfg = compose("config", overrides=["env=hopper", f"algo={algo}", "seed=0", "compile=false",
+                                           "eval.every=1", "eval.episodes=1",
                                            "stop_at_frames=4096", "logger=none"])  # fmt: skip
     Trainer(cfg, tmp_path).run(progress=False)
     with open(tmp_path / "metrics.csv") as f:

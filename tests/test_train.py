@@ -19,6 +19,7 @@ from hydra import compose, initialize_config_dir
 
 from torchrl_trgppo.experiments.cli import register_configs
 from torchrl_trgppo.experiments.config import CONFIG_DIR
+from torchrl_trgppo.experiments.evaluate import Evaluator
 from torchrl_trgppo.experiments.trainer import ConfigError, Trainer
 
 register_configs()  # configs/' schema in Hydra's ConfigStore, as the app has it
@@ -363,11 +364,38 @@ def test_protocol_paper_runs_with_constant_lr_and_an_eval_return_on_every_row(tm
     assert {r["lr"] for r in table} == {"0.0003"}
     for r in table:
         assert r["eval_return"] not in ("", "nan")
-    # the modern protocol anneals and evaluates as well
-    Trainer(cfg_for("total_frames=768", *SMALL), tmp_path / "m").run(progress=False)
+    # the modern protocol anneals, and evaluates as SB3's EvalCallback: 5 episodes after
+    # every 10th update, side by side; NaN on the rows between
+    cfg = cfg_for("total_frames=5120", *SMALL)
+    assert (cfg.eval.every, cfg.eval.episodes) == (10, 5)
+    trainer = Trainer(cfg, tmp_path / "m")
+    assert len(trainer.evaluator.envs) == 5
+    trainer.run(progress=False)
     modern = rows(tmp_path / "m" / "metrics.csv")
     assert float(modern[0]["lr"]) > float(modern[-1]["lr"])
-    assert all(r["eval_return"] not in ("", "nan") for r in modern)
+    evaluated = [int(r["iteration"]) for r in modern if r["eval_return"] not in ("", "nan")]
+    assert evaluated == [10, 20]
+
+
+def test_batched_evaluation_episodes_are_the_sequential_ones(tmp_path):
+    """Five episodes side by side give each episode the return it has when played alone
+    on one environment with the seed it is reset with (returns of a deterministic policy;
+    the batched product may round differently in the last float32 digits)."""
+    trainer = Trainer(cfg_for("env=hopper", "eval.episodes=3", "total_frames=256", *SMALL),
+                      tmp_path)  # fmt: skip
+    batched = trainer.evaluator(7)
+    spec, actor = trainer.spec, trainer.actor
+    train_envs = [group[0] for group in trainer.env_groups]
+    seeds = trainer.evaluator.seeds
+    returns = []
+    for k in range(3):
+        one = Evaluator(spec, actor, train_envs, seeds=[s + k for s in seeds], episodes=1)
+        # episode k of evaluation 7 is reset with seed + 7000 + k: the solo evaluator's
+        # episode 0 with its seed shifted by k
+        returns.append(one(7)[0])
+        one.close()
+    assert batched[0] == pytest.approx(sum(returns) / 3, rel=1e-4)
+    trainer.collector.shutdown()
 
 
 def test_halfcheetah_paper_log_std(tmp_path):
@@ -398,7 +426,7 @@ def test_a_checkpoint_knows_its_run(tmp_path):
     common = ["env=cartpole", "total_frames=768", *SMALL]
     Trainer(cfg_for(*common, "algo=trgppo"), tmp_path).run(progress=False)
     for override, name in (("algo=ppo", "algo.name"), ("total_frames=512", "total_frames"),
-                           ("protocol=paper", "protocol.name"), ("seed=1", "seed")):  # fmt: skip
+                           ("protocol=paper", "protocol."), ("seed=1", "seed")):  # fmt: skip
         with pytest.raises(ConfigError, match=re.escape(name)):
             Trainer(cfg_for(*common, "algo=trgppo", override, "resume=true"), tmp_path)
     with pytest.raises(ConfigError, match="earlier run"):

@@ -12,3 +12,8 @@ ppo:
   advantage_normalization: minibatch
 collector:
   num_envs: 1
+eval:
+  # as Stable-Baselines3's EvalCallback evaluates (5 episodes every 10,000 steps by
+  # default): 5 deterministic episodes, side by side, after every 10th update (20,480 frames)
+  every: 10
+  episodes: 5

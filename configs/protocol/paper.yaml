@@ -18,3 +18,8 @@ ppo:
   epochs: 10                        # run.py: 10 epochs
 collector:
   num_envs: 2                       # run.py:40-41
+eval:
+  # ppo2.py:581-589, 684-735: one deterministic episode after every update (Table 1's
+  # returns, most likely; ../shared/design/reference-code.md)
+  every: 1
+  episodes: 1

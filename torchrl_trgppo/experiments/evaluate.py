@@ -4,7 +4,9 @@ The authors' ``ppo2.py`` (lines 581-589 and 684-735) plays one episode with the 
 mode after each update, on an environment of its own that normalises observations with
 the training run's statistics; Table 1 was most likely computed from these returns
 (``../shared/design/reference-code.md``). :class:`Evaluator` does the same for the app's
-actors; the returns are the task's raw (unnormalised) ones.
+actors (``protocol=paper``), or plays several episodes side by side less often
+(``protocol=modern``: 5 after every 10th update, as Stable-Baselines3's ``EvalCallback``);
+the returns are the task's raw (unnormalised) ones.
 """
 
 from __future__ import annotations
@@ -21,10 +23,14 @@ __all__ = ["Evaluator"]
 
 
 class Evaluator:
-    """Plays ``episodes`` episodes with the policy's mode, one environment per seed.
+    """Plays ``episodes`` episodes with the policy's mode, one environment per seed and
+    episode.
 
-    The seeds' environments step side by side, so one forward of an actor with a leading
-    seed dimension serves them all; each keeps its own episode until it ends.
+    Every seed's episodes step side by side (``seeds x episodes`` environments), so one
+    forward of an actor with a leading seed dimension serves them all; each keeps its own
+    episode until it ends. An episode is reset with the seed it would have had played
+    after the one before it on one environment, so batching changes no return (up to the
+    float rounding of a larger batched product).
 
     Args:
         spec: the task.
@@ -42,9 +48,10 @@ class Evaluator:
     def __init__(self, spec: EnvSpec, actor, train_envs: list, seeds: list[int], episodes: int = 1):
         if len(train_envs) != len(seeds):
             raise ValueError(f"one seed per training env: {len(train_envs)} and {len(seeds)}.")
-        self.envs = [make_gym_env(spec, seed) for seed in seeds]
-        for env, train_env in zip(self.envs, train_envs):
-            frozen_normalization_view(env, train_env)
+        # seed-major: environment j * episodes + k plays seed j's episode k
+        self.envs = [make_gym_env(spec, seed) for seed in seeds for _ in range(episodes)]
+        for j, env in enumerate(self.envs):
+            frozen_normalization_view(env, train_envs[j // episodes])
         self.net, _ = split_actor(actor)
         self.module = None
         self.seeds = list(seeds)
@@ -54,28 +61,28 @@ class Evaluator:
     @torch.no_grad()
     def __call__(self, index: int) -> list[float]:
         """Each seed's mean raw return over the episodes of evaluation ``index``."""
-        n = len(self.envs)
-        returns = [[] for _ in range(n)]
-        for k in range(self.episodes):
-            obs = [env.reset(seed=s + 1000 * index + k)[0] for env, s in zip(self.envs, self.seeds)]
-            running = [True] * n
-            while any(running):
-                obs_t = torch.from_numpy(np.stack(obs))
-                obs_t = obs_t.float() if obs_t.is_floating_point() else obs_t
-                if self.module is None:  # traced once, for the seeds' stacked observations
-                    self.module = traced(self.net.module, obs_t)
-                out = self.module(obs_t)
-                head = out[0] if isinstance(out, tuple) else out
-                # the mode: loc of the Gaussian, the most likely action of a categorical
-                actions = (head.argmax(-1) if self.discrete else head).numpy()
-                for j, env in enumerate(self.envs):
-                    if not running[j]:
-                        continue
-                    obs[j], _, terminated, truncated, info = env.step(actions[j])
-                    if terminated or truncated:
-                        running[j] = False
-                        returns[j].append(float(info.get("raw_return", math.nan)))
-        return [float(np.mean(r)) for r in returns]
+        k = self.episodes
+        obs = [env.reset(seed=self.seeds[j // k] + 1000 * index + j % k)[0]
+               for j, env in enumerate(self.envs)]  # fmt: skip
+        returns = [math.nan] * len(self.envs)
+        running = [True] * len(self.envs)
+        while any(running):
+            obs_t = torch.from_numpy(np.stack(obs))
+            obs_t = obs_t.float() if obs_t.is_floating_point() else obs_t
+            if self.module is None:  # traced once, for the stacked observations
+                self.module = traced(self.net.module, obs_t)
+            out = self.module(obs_t)
+            head = out[0] if isinstance(out, tuple) else out
+            # the mode: loc of the Gaussian, the most likely action of a categorical
+            actions = (head.argmax(-1) if self.discrete else head).numpy()
+            for j, env in enumerate(self.envs):
+                if not running[j]:
+                    continue
+                obs[j], _, terminated, truncated, info = env.step(actions[j])
+                if terminated or truncated:
+                    running[j] = False
+                    returns[j] = float(info.get("raw_return", math.nan))
+        return [float(np.mean(returns[j * k : (j + 1) * k])) for j in range(len(self.seeds))]
 
     def close(self) -> None:
         for env in self.envs:

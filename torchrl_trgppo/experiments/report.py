@@ -255,8 +255,8 @@ def write_table(runs: list[dict], out: Path, note: str = "") -> str:
     ]
     paper_style = [
         "Paper-style (an inference of how Table 1 was computed: the deterministic evaluation "
-        "episode after each update, averaged over seeds into one curve; first iteration at "
-        "the threshold, mean over the last 40% of iterations):",
+        "(protocol=paper: an episode after each update), averaged over seeds into one curve; "
+        "first evaluated iteration at the threshold, mean over the last 40% of iterations):",
         "",
         "| protocol | task | algo | seeds | timesteps to threshold (x1000) "
         "| avg eval return, last 40% | paper (timesteps / return) |",
@@ -384,7 +384,7 @@ _COLOURS = {"ppo": "C0", "trgppo_paper": "C1", "trgppo": "C2", "ppo_penalty": "C
 
 FIGURES = (
     ("return_mean100", "episode return (mean of 100)", "returns"),
-    ("eval_return", "evaluation return (mode, after each update)", "eval_returns"),
+    ("eval_return", "evaluation return (mode)", "eval_returns"),
     ("entropy", "policy entropy", "entropy"),
     ("clip_upper_mean", "upper clipping range, batch mean", "clip_upper_mean"),
     ("clip_upper_max", "upper clipping range, batch max", "clip_upper_max"),
@@ -428,6 +428,9 @@ def plot_figures(runs: list[dict], out: Path) -> list[Path]:
                     x = rs[0]["metrics"]["frames"][:n]
                     y = np.stack([r["metrics"][key][:n] for r in rs])
                     mean, low, high = _mean_band(y)
+                    # an evaluation every few updates leaves NaN between: join the points
+                    keep = np.isfinite(mean)
+                    x, mean, low, high = np.asarray(x)[keep], mean[keep], low[keep], high[keep]
                     (line,) = ax.plot(x, mean, lw=1.3, color=colours[algo], label=algo)
                     ax.fill_between(x, low, high, alpha=0.2, color=colours[algo])
                     handles.setdefault(algo, line)
@@ -514,8 +517,9 @@ What the metrics are:
   the runs that reach it. Average return: the last 40% of the training episodes. IQM:
   interquartile mean over seeds with a 95% percentile-bootstrap interval.
 * Paper-style, an inference of how the paper computed Table 1 (no code for it was
-  released): the deterministic evaluation episode after every update (`eval_return`),
-  averaged over the seeds into one curve; timesteps to threshold is the first iteration
+  released): the deterministic evaluation (`eval_return`; under protocol=paper one
+  episode after every update, under modern 5 episodes after every 10th), averaged over
+  the seeds into one curve; timesteps to threshold is the first iteration
   at which that mean curve reaches the threshold, average return the mean of that curve
   over the last 40% of the iterations.
 
