@@ -15,7 +15,8 @@ and environment creation included), interleaved over ``--repeats`` rounds:
 Prints frames/s of each and the ratios TRGPPO/SB3, TRGPPO/eager and TRGPPO/PPO.
 One environment, as in the paper and SB3's default. Needs ``pip install -e ".[bench]"``.
 
-    python benchmarks/bench_throughput.py --frames 204800 --repeats 2
+    python benchmarks/bench_throughput.py --frames 61440 --repeats 2
+    python benchmarks/bench_throughput.py --frames 204800 --repeats 1 --runs sb3,trgppo
 
 ``--quick`` (what ``.ci/run`` runs): one round of 2048 frames, start-up dominated; it
 checks that the script runs, its ratios mean nothing.
@@ -87,10 +88,15 @@ def main():
     parser.add_argument("--frames", type=int, default=204800)
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--quick", action="store_true", help="one round of 2048 frames (CI)")
+    parser.add_argument("--runs", default=",".join(("sb3", *OURS)),
+                        help="the runs, comma-separated (default: all)")  # fmt: skip
     args = parser.parse_args()
     if args.quick:
         args.frames, args.repeats = 2048, 1
-    times = {name: [] for name in ("sb3", *OURS)}
+    times = {name: [] for name in args.runs.split(",")}
+    unknown = set(times) - {"sb3", *OURS}
+    if unknown:
+        sys.exit(f"--runs: unknown {sorted(unknown)}; the runs are sb3, {', '.join(OURS)}.")
     with tempfile.TemporaryDirectory() as workdir:
         for r in range(args.repeats):
             for name in times:
@@ -105,12 +111,17 @@ def main():
     print(f"\nHalfCheetah-v5, {args.frames} frames, whole runs, median of {args.repeats}:")
     for k, v in fps.items():
         print(f"  {k:15s} {v:7.0f} frames/s")
-    print(f"TRGPPO / SB3 PPO: {fps['trgppo'] / fps['sb3']:.2f}x (without evaluation "
-          f"{fps['trgppo_no_eval'] / fps['sb3']:.2f}x)")  # fmt: skip
-    print(f"TRGPPO / TRGPPO eager (compile=false): {fps['trgppo'] / fps['trgppo_eager']:.2f}x")
-    print(f"TRGPPO eager / SB3 PPO: {fps['trgppo_eager'] / fps['sb3']:.2f}x")
-    print(f"our PPO / SB3 PPO: {fps['ppo'] / fps['sb3']:.2f}x")
-    print(f"TRGPPO cost over our PPO: {fps['ppo'] / fps['trgppo'] - 1:+.1%}")
+    ratios = {
+        "TRGPPO / SB3 PPO": ("trgppo", "sb3"),
+        "TRGPPO without evaluation / SB3 PPO": ("trgppo_no_eval", "sb3"),
+        "TRGPPO / TRGPPO eager (compile=false)": ("trgppo", "trgppo_eager"),
+        "TRGPPO eager / SB3 PPO": ("trgppo_eager", "sb3"),
+        "our PPO / SB3 PPO": ("ppo", "sb3"),
+        "TRGPPO / our PPO": ("trgppo", "ppo"),
+    }
+    for label, (a, b) in ratios.items():
+        if a in fps and b in fps:
+            print(f"{label}: {fps[a] / fps[b]:.2f}x")
 
 
 if __name__ == "__main__":

@@ -377,12 +377,14 @@ def test_protocol_paper_runs_with_constant_lr_and_an_eval_return_on_every_row(tm
     assert evaluated == [10, 20]
 
 
-def test_batched_evaluation_episodes_are_the_sequential_ones(tmp_path):
-    """Five episodes side by side give each episode the return it has when played alone
-    on one environment with the seed it is reset with (returns of a deterministic policy;
-    the batched product may round differently in the last float32 digits)."""
-    trainer = Trainer(cfg_for("env=hopper", "eval.episodes=3", "total_frames=256", *SMALL),
-                      tmp_path)  # fmt: skip
+@pytest.mark.parametrize("seeds", [1, 2])
+def test_batched_evaluation_episodes_are_the_sequential_ones(tmp_path, seeds):
+    """Three episodes side by side (per seed, with stacked seeds too) give each episode
+    the return it has when played alone on one environment with the seed it is reset
+    with (returns of a deterministic policy; the batched product may round differently
+    in the last float32 digits)."""
+    trainer = Trainer(cfg_for("env=hopper", "eval.episodes=3", "total_frames=256",
+                              f"num_seeds={seeds}", *SMALL), tmp_path)  # fmt: skip
     batched = trainer.evaluator(7)
     spec, actor = trainer.spec, trainer.actor
     train_envs = [group[0] for group in trainer.env_groups]
@@ -390,11 +392,12 @@ def test_batched_evaluation_episodes_are_the_sequential_ones(tmp_path):
     returns = []
     for k in range(3):
         one = Evaluator(spec, actor, train_envs, seeds=[s + k for s in seeds], episodes=1)
-        # episode k of evaluation 7 is reset with seed + 7000 + k: the solo evaluator's
-        # episode 0 with its seed shifted by k
-        returns.append(one(7)[0])
+        # episode k of evaluation 7 is reset with seed + 7000 + k: the one-episode
+        # evaluator's episode 0 with its seed shifted by k
+        returns.append(one(7))
         one.close()
-    assert batched[0] == pytest.approx(sum(returns) / 3, rel=1e-4)
+    for j in range(len(seeds)):
+        assert batched[j] == pytest.approx(sum(r[j] for r in returns) / 3, rel=1e-4)
     trainer.collector.shutdown()
 
 

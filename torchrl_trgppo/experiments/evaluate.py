@@ -61,7 +61,10 @@ class Evaluator:
     @torch.no_grad()
     def __call__(self, index: int) -> list[float]:
         """Each seed's mean raw return over the episodes of evaluation ``index``."""
-        k = self.episodes
+        n, k = len(self.seeds), self.episodes
+        # the network's leading dims: [seed, episode] for stacked seeds, [episode] for one
+        # seed (an unstacked network, Atari's CNN, reads a plain batch)
+        lead = (n, k) if n > 1 else (k,)
         obs = [env.reset(seed=self.seeds[j // k] + 1000 * index + j % k)[0]
                for j, env in enumerate(self.envs)]  # fmt: skip
         returns = [math.nan] * len(self.envs)
@@ -69,12 +72,14 @@ class Evaluator:
         while any(running):
             obs_t = torch.from_numpy(np.stack(obs))
             obs_t = obs_t.float() if obs_t.is_floating_point() else obs_t
+            obs_t = obs_t.reshape(*lead, *obs_t.shape[1:])
             if self.module is None:  # traced once, for the stacked observations
                 self.module = traced(self.net.module, obs_t)
             out = self.module(obs_t)
             head = out[0] if isinstance(out, tuple) else out
             # the mode: loc of the Gaussian, the most likely action of a categorical
-            actions = (head.argmax(-1) if self.discrete else head).numpy()
+            mode = head.argmax(-1) if self.discrete else head
+            actions = mode.reshape(n * k, *mode.shape[len(lead) :]).numpy()
             for j, env in enumerate(self.envs):
                 if not running[j]:
                     continue
@@ -82,7 +87,7 @@ class Evaluator:
                 if terminated or truncated:
                     running[j] = False
                     returns[j] = float(info.get("raw_return", math.nan))
-        return [float(np.mean(returns[j * k : (j + 1) * k])) for j in range(len(self.seeds))]
+        return [float(np.mean(returns[j * k : (j + 1) * k])) for j in range(n)]
 
     def close(self) -> None:
         for env in self.envs:
