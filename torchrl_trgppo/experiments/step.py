@@ -14,7 +14,8 @@ arithmetic-bound, so how it is run decides the update's speed:
   calling ``optimizer.step()`` leaves five graphs per step: ``Optimizer.step`` breaks
   the graph on purpose around itself (``torch/optim/optimizer.py``) and the fused Adam
   kernel is not traceable, and each graph's guards are checked on every call. One graph
-  is about 2.2x faster here (``benchmarks/bench_step.py``).
+  is about 2.4x faster than that and 5x faster than eager on HalfCheetah here
+  (``benchmarks/bench_step.py``).
 
 The two paths compute the same step (the test compares them to float tolerance); the
 optimizer stays a ``torch.optim.Adam`` with its own state, so checkpoints are the same.
