@@ -38,7 +38,12 @@ def test_clipping_out_of_place_is_clip_grad_norm_for_one_seed():
 
 
 @pytest.mark.compile
-@pytest.mark.parametrize("extra", [["env=hopper"], ["env=cartpole", "num_seeds=2"]])
+@pytest.mark.parametrize(
+    "extra",
+    # the default (one seed) in the main suite; stacked seeds, a second compilation of
+    # about half a minute, with the slow tests
+    [["env=hopper"], pytest.param(["env=cartpole", "num_seeds=2"], marks=pytest.mark.slow)],
+)
 def test_the_compiled_step_is_the_eager_step(tmp_path, extra):
     """From the same parameters and Adam state, a run of compiled steps (an annealed
     learning rate included, so a tensor, not a recompilation) ends where the eager steps
