@@ -166,6 +166,38 @@ def test_stacked_networks_start_as_their_solo_runs():
 
 
 @pytest.mark.parametrize("env_name", ["Hopper-v5", "CartPole-v1"])
+@pytest.mark.parametrize("seeds", [[3], [3, 4, 5]])
+def test_the_inference_function_is_the_network_and_sees_updates(env_name, seeds):
+    """The collector's and evaluator's per-step function gives the network's values
+    exactly (the same operations), reads in-place weight updates, and knows only the
+    networks it was written for."""
+    import gymnasium as gym
+
+    from torchrl_trgppo.experiments.collector import split_actor
+    from torchrl_trgppo.experiments.models import NatureCNN, inference_function
+
+    env = gym.make(env_name)
+    actor, critic, _ = build_seed_actor_critic(seeds, env.observation_space.shape, env.action_space)
+    net = split_actor(actor)[0].module
+    for shape in [(len(seeds), 1), (len(seeds), 4)]:
+        obs = torch.randn(*shape, env.observation_space.shape[0])
+        with torch.no_grad():
+            for module in (net, critic.module):
+                want = module(obs)
+                got = inference_function(module)(obs)
+                for w, g in zip(*(((x,) if torch.is_tensor(x) else x) for x in (want, got))):
+                    assert g.shape == w.shape and torch.equal(g, w)
+    fn = inference_function(net)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.add_(0.5)  # an optimizer's in-place step
+    with torch.no_grad():
+        head = lambda x: x[0] if isinstance(x, tuple) else x  # noqa: E731
+        assert torch.equal(head(fn(obs)), head(net(obs)))
+    assert inference_function(NatureCNN()) is None
+    assert inference_function(torch.nn.Linear(3, 2)) is None
+
+
 def test_kl_to_clip_and_the_loss_give_each_seed_its_solo_bounds(env_name):
     import gymnasium as gym
 

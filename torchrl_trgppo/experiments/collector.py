@@ -24,6 +24,8 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictModule, TensorDictModule
 from torchrl.collectors import BaseCollector
 
+from torchrl_trgppo.experiments.models import inference_function
+
 __all__ = ["GymCollector", "TorchRLCollector", "make_torchrl_env", "split_actor", "traced"]
 
 
@@ -188,6 +190,10 @@ class GymCollector(BaseCollector):
         return (n,) if self.num_seeds is None else (self.num_seeds, n // self.num_seeds)
 
     def _policy_fn(self):
+        # made again every batch: it reads the weights (and the scale) of the last update
+        fn = inference_function(self._net.module)
+        if fn is not None:
+            return fn
         if getattr(self, "_traced", None) is None:
             obs = torch.from_numpy(self._obs)
             obs = obs.float() if obs.is_floating_point() else obs
@@ -217,6 +223,8 @@ class GymCollector(BaseCollector):
         loc, scale = out[0], out[1]
         if gens is None:
             return loc + scale * torch.randn_like(loc)
+        if len(gens) == 1:  # the same draw as the stack of one, a call less
+            return loc + scale * torch.randn(loc.shape[1:], generator=gens[0]).unsqueeze(0)
         noise = torch.stack([torch.randn(loc.shape[1:], generator=g) for g in gens])
         return loc + scale * noise
 
@@ -237,22 +245,27 @@ class GymCollector(BaseCollector):
         module = self._policy_fn()
         obs = self._obs
         envs = self.envs
+        floating = np.issubdtype(obs.dtype, np.floating)
+        # the per-step writes go through numpy views of the buffers: a numpy assignment
+        # costs a fifth of a torch one, and at one environment the step's overhead is
+        # the collection's cost
         for t in range(steps):
             obs_buf[:, t] = obs
             obs_t = torch.from_numpy(obs)
-            if obs_t.is_floating_point():  # MuJoCo gives float64; Atari frames stay uint8
+            if floating:  # MuJoCo gives float64; Atari frames stay uint8
                 obs_t = obs_t.float()
             out = module(obs_t.reshape(*lead, *obs_t.shape[1:]))
             out = out if isinstance(out, tuple) else (out,)
             action = self._sample(out)
-            action = action.reshape(n) if self.discrete else action.reshape(n, action.shape[-1])
+            action_np = action.numpy().reshape(n, *action.shape[len(lead) :])
             if params is None:  # shapes known after the first forward
                 params = [torch.empty(n, steps, *v.shape[len(lead) :], dtype=v.dtype) for v in out]
-                actions = torch.empty(n, steps, *action.shape[1:], dtype=action.dtype)
-            for buf, v in zip(params, out):
-                buf[:, t] = v.reshape(n, *v.shape[len(lead) :])
-            actions[:, t] = action
-            action_np = action.numpy()
+                actions = torch.empty(n, steps, *action_np.shape[1:], dtype=action.dtype)
+                params_np = [p.numpy() for p in params]
+                actions_np = actions.numpy()
+            for buf, v in zip(params_np, out):
+                buf[:, t] = v.numpy().reshape(n, *v.shape[len(lead) :])
+            actions_np[:, t] = action_np
             next_obs = np.empty_like(obs)
             for i, env in enumerate(envs):
                 o, r, term, trunc, info = env.step(action_np[i])

@@ -13,6 +13,7 @@ task's own.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -74,11 +75,17 @@ class RawReturn(gym.Wrapper):
 
 class _RunningMeanStd:
     """Running mean and variance, updated one sample at a time (Chan et al.'s merge with
-    a batch of one, as Baselines' ``RunningMeanStd`` with its initial count of 1e-4)."""
+    a batch of one, as Baselines' ``RunningMeanStd`` with its initial count of 1e-4).
+
+    A scalar statistic (the return's) is kept as Python floats: the same float64
+    arithmetic as numpy's, without numpy's per-call cost on 0-d arrays."""
 
     def __init__(self, shape=()):
-        self.mean = np.zeros(shape, np.float64)
-        self.var = np.ones(shape, np.float64)
+        if shape == ():
+            self.mean, self.var = 0.0, 1.0
+        else:
+            self.mean = np.zeros(shape, np.float64)
+            self.var = np.ones(shape, np.float64)
         self.count = 1e-4
 
     def update(self, x) -> None:
@@ -128,7 +135,8 @@ class BaselinesNormalize(gym.Wrapper):
         if self.update:
             self.obs_rms.update(obs)
         out = (obs - self.obs_rms.mean) / np.sqrt(self.obs_rms.var + self.epsilon)
-        return np.clip(out, -self.clip, self.clip)
+        # np.clip's values (NaN stays NaN) at a third of its cost on a small array
+        return np.minimum(np.maximum(out, -self.clip, out=out), self.clip, out=out)
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
@@ -139,10 +147,11 @@ class BaselinesNormalize(gym.Wrapper):
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         if self.ret_rms is not None and self.update:
-            self.ret = self.ret * self.gamma + reward
+            self.ret = self.ret * self.gamma + float(reward)
             self.ret_rms.update(self.ret)
-            reward = reward / np.sqrt(self.ret_rms.var + self.epsilon)
-            reward = float(np.clip(reward, -self.clip, self.clip))
+            reward = float(reward) / math.sqrt(self.ret_rms.var + self.epsilon)
+            # np.clip's value for a float (NaN stays NaN: max and min keep their first argument)
+            reward = min(max(reward, -self.clip), self.clip)
             if (terminated or truncated) and self.reset_return_at_done:
                 self.ret = 0.0
         return self._obs(obs), reward, terminated, truncated, info
@@ -239,8 +248,10 @@ def load_normalization_state(env: gym.Env, state: dict[str, torch.Tensor]) -> No
         rms = getattr(norm, name)
         if rms is not None and f"{name}_mean" in state:
             shape = np.shape(rms.mean)
-            rms.mean = state[f"{name}_mean"].numpy().reshape(shape).copy()
-            rms.var = state[f"{name}_var"].numpy().reshape(shape).copy()
+            mean = state[f"{name}_mean"].numpy().reshape(shape).copy()
+            var = state[f"{name}_var"].numpy().reshape(shape).copy()
+            # a scalar statistic stays a Python float (see _RunningMeanStd)
+            rms.mean, rms.var = (float(mean), float(var)) if shape == () else (mean, var)
             rms.count = float(state[f"{name}_count"])
     norm.ret = float(state.get("ret", torch.tensor(0.0)))
 

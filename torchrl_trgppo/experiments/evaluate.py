@@ -18,6 +18,7 @@ import torch
 
 from torchrl_trgppo.experiments.collector import split_actor, traced
 from torchrl_trgppo.experiments.envs import EnvSpec, frozen_normalization_view, make_gym_env
+from torchrl_trgppo.experiments.models import inference_function
 
 __all__ = ["Evaluator"]
 
@@ -69,13 +70,17 @@ class Evaluator:
                for j, env in enumerate(self.envs)]  # fmt: skip
         returns = [math.nan] * len(self.envs)
         running = [True] * len(self.envs)
+        # the weights of this moment (the known networks), else one trace kept
+        module = inference_function(self.net.module)
         while any(running):
             obs_t = torch.from_numpy(np.stack(obs))
             obs_t = obs_t.float() if obs_t.is_floating_point() else obs_t
             obs_t = obs_t.reshape(*lead, *obs_t.shape[1:])
-            if self.module is None:  # traced once, for the stacked observations
-                self.module = traced(self.net.module, obs_t)
-            out = self.module(obs_t)
+            if module is None:  # traced once, for the stacked observations
+                if self.module is None:
+                    self.module = traced(self.net.module, obs_t)
+                module = self.module
+            out = module(obs_t)
             head = out[0] if isinstance(out, tuple) else out
             # the mode: loc of the Gaussian, the most likely action of a categorical
             mode = head.argmax(-1) if self.discrete else head

@@ -20,7 +20,13 @@ from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
 from torch import nn
 from torchrl.modules import IndependentNormal, ProbabilisticActor, ValueOperator
 
-__all__ = ["SeedMLP", "SeedNormalScale", "build_actor_critic", "build_seed_actor_critic"]
+__all__ = [
+    "SeedMLP",
+    "SeedNormalScale",
+    "build_actor_critic",
+    "build_seed_actor_critic",
+    "inference_function",
+]
 
 
 def _ortho(layer: nn.Module, gain: float) -> nn.Module:
@@ -240,3 +246,61 @@ def build_seed_actor_critic(
     actor = ProbabilisticActor(module, list(module.out_keys), return_log_prob=True, **dist)
     critic = ValueOperator(SeedMLP([c.module for c in critics]), in_keys=["observation"])
     return actor, critic, generators
+
+
+def inference_function(module: nn.Module):
+    """A function of the observation that computes what ``module`` computes, with the same
+    operations (so the same values), for the collector's and the evaluator's step at one
+    sample; ``None`` for a module it does not know.
+
+    Known: a :class:`SeedMLP` and ``nn.Sequential(SeedMLP, SeedNormalScale)``. Why: at one
+    sample every PyTorch call costs about 3 us, and ``nn.Module`` dispatch,
+    ``ParameterList`` indexing and the state-independent scale (the same for every step
+    between two updates) cost more than the arithmetic; ``torch.jit.trace`` removes the
+    first two only. The function reads the weights through detached views of the
+    parameters (in-place updates are seen) and computes the scale when it is made, so
+    make it again after every update (it costs a few microseconds).
+    """
+    if isinstance(module, SeedMLP):
+        return _seed_mlp_function(module)
+    if (
+        isinstance(module, nn.Sequential)
+        and len(module) == 2
+        and isinstance(module[0], SeedMLP)
+        and isinstance(module[1], SeedNormalScale)
+    ):
+        mlp = _seed_mlp_function(module[0])
+        head = module[1]
+        n, d = head.log_scale.shape
+        # exp then expand equals expand then exp elementwise: the forward's values
+        scale = head.log_scale.detach().exp().clamp_min(head.scale_lb)
+
+        def policy(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            loc = mlp(x)
+            return loc, scale.reshape(n, *([1] * (loc.ndim - 2)), d).expand_as(loc)
+
+        return policy
+    return None
+
+
+def _seed_mlp_function(mlp: SeedMLP):
+    weights = [w.detach() for w in mlp.weights]
+    biases = [b.detach() for b in mlp.biases]
+    layers = []
+    i = 0
+    for act in mlp.acts:
+        if act == "linear":
+            layers.append((weights[i], biases[i]))
+            i += 1
+        else:
+            layers.append(torch.tanh if act == "tanh" else torch.relu)
+    n = mlp.num_seeds
+
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        lead = x.shape[:-1]
+        x = x.reshape(n, -1, x.shape[-1])
+        for layer in layers:
+            x = torch.baddbmm(layer[1], x, layer[0]) if isinstance(layer, tuple) else layer(x)
+        return x.reshape(*lead, x.shape[-1])
+
+    return forward
