@@ -88,12 +88,13 @@ def collection_only(n: int, steps: int) -> tuple[float, float]:
     def cum(name, file=""):
         return sum(v[3] for k, v in stats.items() if k[2] == name and file in k[0])
 
-    # the outermost wrapper's step holds every layer below it
-    env_steps = [v[3] for k, v in stats.items() if k[2] == "step" and "experiments/envs.py" in k[0]]
+    # the collector's step holds the environments, their wrappers and the normalisation
+    # (stacked from two environments on, else the wrappers' own)
+    norm = sum(cum(f, "experiments/envs.py") for f in ("_observations", "_rewards", "update"))
     parts = {
-        "environments (wrappers and normalisation included)": max(env_steps),
+        "environments (wrappers and normalisation included)": cum("_step", "collector.py"),
         "of which the MuJoCo simulator": cum("<built-in method mujoco._functions.mj_step>"),
-        "of which the normalisation statistics": cum("update", "experiments/envs.py"),
+        "of which Baselines' normalisation": norm,
         "action noise": cum("<built-in method torch.randn>"),
     }
     print(f"GymCollector profile ({n} envs x {steps} steps, cProfile, {total:.2f} s): "

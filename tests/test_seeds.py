@@ -198,6 +198,7 @@ def test_the_inference_function_is_the_network_and_sees_updates(env_name, seeds)
     assert inference_function(torch.nn.Linear(3, 2)) is None
 
 
+@pytest.mark.parametrize("env_name", ["Hopper-v5", "CartPole-v1"])
 def test_kl_to_clip_and_the_loss_give_each_seed_its_solo_bounds(env_name):
     import gymnasium as gym
 

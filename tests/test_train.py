@@ -466,3 +466,65 @@ def test_sigint_and_sigterm_checkpoint_and_stop_cleanly(tmp_path, signum):
     out = run_cli(tmp_path, *overrides, "resume=true")
     assert out.returncode == 0, out.stderr[-2000:]
     assert [int(r["iteration"]) for r in rows(metrics)] == list(range(1, 81))
+
+
+@pytest.mark.parametrize("paper", [False, True])
+def test_stacked_normalization_is_the_wrappers_bit_for_bit(paper):
+    """StackedNormalize (the collector's, from two environments on) gives the values
+    BaselinesNormalize gives one environment at a time: two sets of statistics shared by
+    two environments each, Hopper's frequent resets, both protocols' settings."""
+    import numpy as np
+
+    from torchrl_trgppo.experiments.envs import (
+        EnvSpec,
+        StackedNormalize,
+        make_gym_env,
+        normalization_state,
+        share_normalization,
+    )
+
+    spec = EnvSpec(id="Hopper-v5", clip_action=not paper, reset_return_at_done=not paper)
+    seeds = [3, 1003, 4, 1004]
+
+    def envs():
+        out = [make_gym_env(spec, s) for s in seeds]
+        share_normalization(out[:2])
+        share_normalization(out[2:])
+        for env, s in zip(out, seeds):
+            env.reset(seed=s)
+        return out
+
+    ref, mine = envs(), envs()
+    stacked = StackedNormalize(mine)
+    inner = [env.env for env in mine]  # below BaselinesNormalize (ClipAction stays)
+    rng = np.random.default_rng(0)
+    resets = 0
+    for _batch in range(3):  # statistics gathered and written back per chunk, as per batch
+        stacked.load()
+        for _ in range(100):
+            action = rng.uniform(-1.5, 1.5, (4, 3))
+            want_obs, want_reward, want_first, done = [], [], [], []
+            for env, a in zip(ref, action):
+                o, r, term, trunc, _ = env.step(a)
+                want_obs.append(o)
+                want_reward.append(r)
+                done.append(term or trunc)
+                if term or trunc:
+                    want_first.append(env.reset()[0])
+            raw = [env.step(a)[:4] for env, a in zip(inner, action)]
+            first = [env.reset()[0] for env, d in zip(inner, done) if d]
+            resets += len(first)
+            obs, reward, reset = stacked.step(
+                np.stack([r[0] for r in raw]), np.array([r[1] for r in raw]), np.array(done),
+                np.stack(first) if first else None,
+            )  # fmt: skip
+            assert np.array_equal(obs, np.stack(want_obs))
+            assert np.array_equal(reward, np.array(want_reward))
+            if first:
+                assert np.array_equal(reset, np.stack(want_first))
+        stacked.store()
+        for a, b in zip(ref, mine):
+            sa, sb = normalization_state(a), normalization_state(b)
+            assert sa.keys() == sb.keys()
+            assert all(torch.equal(sa[k], sb[k]) for k in sa)
+    assert resets > 4  # the reset path ran

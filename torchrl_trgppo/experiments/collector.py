@@ -24,6 +24,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictModule, TensorDictModule
 from torchrl.collectors import BaseCollector
 
+from torchrl_trgppo.experiments.envs import BaselinesNormalize, StackedNormalize
 from torchrl_trgppo.experiments.models import inference_function
 
 __all__ = ["GymCollector", "TorchRLCollector", "make_torchrl_env", "split_actor", "traced"]
@@ -66,7 +67,12 @@ class GymCollector(BaseCollector):
     Actions are drawn from the actor's own distribution: ``loc + scale * noise`` for an
     unsquashed diagonal Gaussian (``Normal``, ``IndependentNormal``), a categorical draw
     for ``Categorical``; any other distribution (``TanhNormal``, ...) is refused, use
-    :class:`TorchRLCollector` for those.
+    :class:`TorchRLCollector` for those. The network runs through
+    :func:`~torchrl_trgppo.experiments.models.inference_function` where it is one of the
+    project's (else a ``torch.jit.trace``). From two environments on, where every one
+    ends in :class:`~torchrl_trgppo.experiments.envs.BaselinesNormalize`, the collector
+    steps them below it (and below ``ClipAction``) and normalises the stacked arrays
+    with :class:`~torchrl_trgppo.experiments.envs.StackedNormalize`: the same values.
 
     Args:
         env_fns: one callable per environment returning a (seeded) gymnasium env; with
@@ -135,6 +141,21 @@ class GymCollector(BaseCollector):
         space = self.envs[0].action_space
         self.discrete = isinstance(space, gym.spaces.Discrete)
         self._param_keys = list(self._net.out_keys)
+        # Baselines' normalisation on the stacked arrays where every environment has it:
+        # the collector steps below the wrapper (and below ClipAction, clipping at once).
+        # From two environments on: at one, numpy on one-row arrays costs more than the
+        # wrapper's Python floats (HalfCheetah rollouts, paired: 2 envs equal, 10 envs
+        # 123 -> 100 us/frame)
+        self._stacked, self._inner, self._action_bounds = None, self.envs, None
+        if len(self.envs) >= 2 and all(
+            isinstance(env, BaselinesNormalize) and env.update for env in self.envs
+        ):
+            self._stacked = StackedNormalize(self.envs)
+            self._inner = [env.env for env in self.envs]
+            if all(isinstance(env, gym.wrappers.ClipAction) for env in self._inner):
+                space = self._inner[0].env.action_space
+                self._action_bounds = (space.low, space.high)
+                self._inner = [env.env for env in self._inner]
 
     # -- BaseCollector interface ---------------------------------------------------------
     def set_seed(self, seed: int | list[int], static_seed: bool = False) -> int:
@@ -228,6 +249,36 @@ class GymCollector(BaseCollector):
         noise = torch.stack([torch.randn(loc.shape[1:], generator=g) for g in gens])
         return loc + scale * noise
 
+    def _step(self, action, t, next_buf, reward, terminated, truncated, ep_return):
+        """Step every environment with its row of ``action``, write step ``t`` into the
+        buffers and reset the finished episodes; returns the next observations."""
+        stacked = self._stacked
+        envs = self.envs if stacked is None else self._inner
+        if stacked is not None and self._action_bounds is not None:
+            action = np.clip(action, *self._action_bounds)  # ClipAction's, for all at once
+        obs = np.empty_like(next_buf[:, t])
+        rewards = np.empty(len(envs), np.float64)  # the raw rewards, before float32
+        first = {}
+        for i, env in enumerate(envs):
+            o, r, term, trunc, info = env.step(action[i])
+            obs[i] = o
+            rewards[i] = r
+            terminated[i, t, 0] = term
+            truncated[i, t, 0] = trunc
+            ep_return[i, t, 0] = info["raw_return"]
+            if term or trunc:  # the last observation is stored, the next episode starts
+                first[i] = env.reset()[0]
+        if stacked is not None:  # the wrappers' normalisation, in their order
+            done = terminated[:, t, 0] | truncated[:, t, 0]
+            reset = np.stack([first[i] for i in sorted(first)]) if first else None
+            obs, rewards, reset = stacked.step(obs, rewards, done, reset)
+            first = dict(zip(sorted(first), reset)) if first else {}
+        reward[:, t, 0] = rewards
+        next_buf[:, t] = obs
+        for i, o in first.items():
+            obs[i] = o
+        return obs
+
     @torch.no_grad()
     def rollout(self) -> TensorDictBase:
         """One batch of ``frames_per_batch`` steps, continuing the running episodes."""
@@ -243,8 +294,9 @@ class GymCollector(BaseCollector):
         ep_return = np.zeros((n, steps, 1), dtype=np.float32)
         params, actions = None, None
         module = self._policy_fn()
+        if self._stacked is not None:
+            self._stacked.load()
         obs = self._obs
-        envs = self.envs
         floating = np.issubdtype(obs.dtype, np.floating)
         # the per-step writes go through numpy views of the buffers: a numpy assignment
         # costs a fifth of a torch one, and at one environment the step's overhead is
@@ -266,18 +318,9 @@ class GymCollector(BaseCollector):
             for buf, v in zip(params_np, out):
                 buf[:, t] = v.numpy().reshape(n, *v.shape[len(lead) :])
             actions_np[:, t] = action_np
-            next_obs = np.empty_like(obs)
-            for i, env in enumerate(envs):
-                o, r, term, trunc, info = env.step(action_np[i])
-                reward[i, t, 0] = r
-                terminated[i, t, 0] = term
-                truncated[i, t, 0] = trunc
-                ep_return[i, t, 0] = info["raw_return"]
-                next_buf[i, t] = o
-                if term or trunc:
-                    o, _ = env.reset()
-                next_obs[i] = o
-            obs = next_obs
+            obs = self._step(action_np, t, next_buf, reward, terminated, truncated, ep_return)
+        if self._stacked is not None:
+            self._stacked.store()
         self._obs = obs
 
         td = TensorDict(

@@ -23,7 +23,9 @@ import torch
 __all__ = [
     "BaselinesNormalize",
     "EnvSpec",
+    "FrozenStackedNormalize",
     "RawReturn",
+    "StackedNormalize",
     "episode_state",
     "frozen_normalization_view",
     "load_episode_state",
@@ -155,6 +157,182 @@ class BaselinesNormalize(gym.Wrapper):
             if (terminated or truncated) and self.reset_return_at_done:
                 self.ret = 0.0
         return self._obs(obs), reward, terminated, truncated, info
+
+
+class StackedNormalize:
+    """:class:`BaselinesNormalize` of many environments at once, on their stacked arrays.
+
+    A collector steps each environment below its ``BaselinesNormalize`` wrapper and
+    normalises the stacked observations and rewards here: one numpy operation per step
+    for all environments instead of a dozen per environment, which at ten environments
+    is a fifth of the collection. The statistics are the wrappers' own (shared by
+    :func:`share_normalization`, read by evaluations and checkpoints): :meth:`load`
+    gathers them before a batch, :meth:`store` writes them back after it. The updates run
+    in the wrappers' order (the environments of one set of statistics one after another,
+    a step's observation before the reset's), so every value is the wrappers' bit for bit.
+
+    Args:
+        norms: the environments' ``BaselinesNormalize`` wrappers (statistics updated,
+            one setting for all).
+    """
+
+    def __init__(self, norms: list[BaselinesNormalize]):
+        first = norms[0]
+        settings = {
+            (n.obs_rms is None, n.ret_rms is None, n.clip, n.gamma, n.epsilon,
+             n.reset_return_at_done, n.update)
+            for n in norms
+        }  # fmt: skip
+        if len(settings) != 1 or not first.update:
+            raise ValueError("StackedNormalize needs updating wrappers of one setting.")
+        self.norms = norms
+        self.clip, self.gamma, self.epsilon = first.clip, first.gamma, first.epsilon
+        self.reset_return_at_done = first.reset_return_at_done
+        self.with_obs, self.with_reward = first.obs_rms is not None, first.ret_rms is not None
+
+    @staticmethod
+    def _groups(stats: list) -> tuple[list, np.ndarray, list[np.ndarray]]:
+        # the distinct statistics, each environment's one, and the environments by their
+        # rank among those sharing one (no two of a rank share: one numpy update each)
+        objs, group, rank, seen = [], [], [], {}
+        for s in stats:
+            if id(s) not in seen:
+                seen[id(s)] = len(objs)
+                objs.append(s)
+            group.append(seen[id(s)])
+            rank.append(sum(1 for g in group[:-1] if g == group[-1]))
+        rank = np.asarray(rank)
+        return objs, np.asarray(group), [np.flatnonzero(rank == r) for r in range(rank.max() + 1)]
+
+    def load(self) -> None:
+        """Gather the wrappers' statistics and running returns (before a batch)."""
+        if self.with_obs:
+            self.obs_objs, self.obs_group, self.obs_ranks = self._groups(
+                [n.obs_rms for n in self.norms]
+            )
+            self.obs_mean = np.stack([o.mean for o in self.obs_objs])
+            self.obs_var = np.stack([o.var for o in self.obs_objs])
+            self.obs_count = np.array([o.count for o in self.obs_objs], np.float64)
+            self.obs_solo = len(self.obs_objs) == len(self.norms)
+        if self.with_reward:
+            self.ret_objs, self.ret_group, self.ret_ranks = self._groups(
+                [n.ret_rms for n in self.norms]
+            )
+            self.ret_mean = np.array([o.mean for o in self.ret_objs], np.float64)
+            self.ret_var = np.array([o.var for o in self.ret_objs], np.float64)
+            self.ret_count = np.array([o.count for o in self.ret_objs], np.float64)
+            self.ret = np.array([n.ret for n in self.norms], np.float64)
+            self.ret_solo = len(self.ret_objs) == len(self.norms)
+
+    def store(self) -> None:
+        """Write the statistics and running returns back into the wrappers (after a batch)."""
+        if self.with_obs:
+            for g, o in enumerate(self.obs_objs):
+                o.mean, o.var = self.obs_mean[g].copy(), self.obs_var[g].copy()
+                o.count = float(self.obs_count[g])
+        if self.with_reward:
+            for g, o in enumerate(self.ret_objs):
+                o.mean, o.var = float(self.ret_mean[g]), float(self.ret_var[g])
+                o.count = float(self.ret_count[g])
+            for n, ret in zip(self.norms, self.ret):
+                n.ret = float(ret)
+
+    def _observations(self, idx, obs: np.ndarray) -> np.ndarray:
+        # _RunningMeanStd.update and BaselinesNormalize._obs, row by row; idx None: every
+        # environment, one statistics each (the default), without gathers
+        g = slice(None) if idx is None else self.obs_group[idx]
+        mean, var, count = self.obs_mean[g], self.obs_var[g], self.obs_count[g][:, None]
+        delta = obs - mean
+        total = count + 1.0
+        mean = mean + delta / total
+        var = (var * count + delta * delta * count / total) / total
+        self.obs_mean[g], self.obs_var[g], self.obs_count[g] = mean, var, total[:, 0]
+        out = (obs - mean) / np.sqrt(var + self.epsilon)
+        return np.minimum(np.maximum(out, -self.clip, out=out), self.clip, out=out)
+
+    def _rewards(self, idx, reward: np.ndarray) -> np.ndarray:
+        # BaselinesNormalize.step's reward scaling, row by row (idx as above)
+        g = slice(None) if idx is None else self.ret_group[idx]
+        e = slice(None) if idx is None else idx
+        ret = self.ret[e] * self.gamma + reward
+        self.ret[e] = ret
+        count = self.ret_count[g]
+        delta = ret - self.ret_mean[g]
+        total = count + 1.0
+        self.ret_mean[g] = self.ret_mean[g] + delta / total
+        var = (self.ret_var[g] * count + delta * delta * count / total) / total
+        self.ret_var[g], self.ret_count[g] = var, total
+        out = reward / np.sqrt(var + self.epsilon)
+        return np.minimum(np.maximum(out, -self.clip, out=out), self.clip, out=out)
+
+    def step(self, obs, reward, done, reset_obs):
+        """The wrappers' outputs for one step of every environment: ``obs`` (stacked raw
+        observations), ``reward`` and ``done`` (``[n]``), ``reset_obs`` (the raw first
+        observations of the environments that were reset, in their order, or ``None``).
+        Returns the normalised ``(obs, reward, reset_obs)``."""
+        reward = np.asarray(reward, np.float64)
+        finished = np.flatnonzero(done)
+        if self.with_reward:
+            if self.ret_solo:
+                reward = self._rewards(None, reward)
+            else:
+                reward = reward.copy()
+                for idx in self.ret_ranks:
+                    reward[idx] = self._rewards(idx, reward[idx])
+            if self.reset_return_at_done:
+                self.ret[finished] = 0.0
+        if not self.with_obs:
+            return obs, reward, reset_obs
+        obs = np.asarray(obs, np.float64)
+        out_reset = None
+        if self.obs_solo:
+            obs = self._observations(None, obs)
+            if len(finished):  # the reset's observation comes after the step's
+                out_reset = self._observations(finished, np.asarray(reset_obs, np.float64))
+            return obs, reward, out_reset
+        obs = obs.copy()
+        position = np.full(len(done), -1)
+        position[finished] = np.arange(len(finished))
+        if len(finished):
+            reset_obs = np.asarray(reset_obs, np.float64)
+            out_reset = np.empty_like(reset_obs)
+        for idx in self.obs_ranks:
+            obs[idx] = self._observations(idx, obs[idx])
+            ridx = idx[done[idx]]
+            if len(ridx):
+                out_reset[position[ridx]] = self._observations(ridx, reset_obs[position[ridx]])
+        return obs, reward, out_reset
+
+
+class FrozenStackedNormalize:
+    """The observation normalisation of :func:`frozen_normalization_view` environments
+    (an evaluation's), for many at once: the statistics do not move during an evaluation,
+    so :meth:`load` reads them once and every step is one operation on the stacked
+    observations, with the wrappers' values.
+
+    Args:
+        norms: the environments' ``BaselinesNormalize`` wrappers (frozen views).
+    """
+
+    def __init__(self, norms: list[BaselinesNormalize]):
+        if any(n.update for n in norms) or len({n.obs_rms is None for n in norms}) != 1:
+            raise ValueError("FrozenStackedNormalize needs frozen views of one setting.")
+        self.norms = norms
+        self.clip, self.epsilon = norms[0].clip, norms[0].epsilon
+        self.with_obs = norms[0].obs_rms is not None
+
+    def load(self) -> None:
+        """Read the training statistics of this moment (before an evaluation)."""
+        if self.with_obs:
+            self.mean = np.stack([n.obs_rms.mean for n in self.norms])
+            self.std = np.sqrt(np.stack([n.obs_rms.var for n in self.norms]) + self.epsilon)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        """The normalised observations of the stacked raw ones (``BaselinesNormalize._obs``)."""
+        if not self.with_obs:
+            return obs
+        out = (obs - self.mean) / self.std
+        return np.minimum(np.maximum(out, -self.clip, out=out), self.clip, out=out)
 
 
 def share_normalization(envs: list[gym.Env]) -> None:

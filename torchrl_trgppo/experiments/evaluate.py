@@ -13,11 +13,18 @@ from __future__ import annotations
 
 import math
 
+import gymnasium as gym
 import numpy as np
 import torch
 
 from torchrl_trgppo.experiments.collector import split_actor, traced
-from torchrl_trgppo.experiments.envs import EnvSpec, frozen_normalization_view, make_gym_env
+from torchrl_trgppo.experiments.envs import (
+    BaselinesNormalize,
+    EnvSpec,
+    FrozenStackedNormalize,
+    frozen_normalization_view,
+    make_gym_env,
+)
 from torchrl_trgppo.experiments.models import inference_function
 
 __all__ = ["Evaluator"]
@@ -58,6 +65,16 @@ class Evaluator:
         self.seeds = list(seeds)
         self.episodes = episodes
         self.discrete = not hasattr(self.envs[0].action_space, "low")
+        # the normalisation (and ClipAction's clip) on the stacked arrays where every
+        # environment has it, the environments stepped below the wrappers
+        self.stacked, self.inner, self.action_bounds = None, self.envs, None
+        if len(self.envs) >= 2 and all(isinstance(e, BaselinesNormalize) for e in self.envs):
+            self.stacked = FrozenStackedNormalize(self.envs)
+            self.inner = [env.env for env in self.envs]
+            if all(isinstance(env, gym.wrappers.ClipAction) for env in self.inner):
+                space = self.inner[0].env.action_space
+                self.action_bounds = (space.low, space.high)
+                self.inner = [env.env for env in self.inner]
 
     @torch.no_grad()
     def __call__(self, index: int) -> list[float]:
@@ -66,14 +83,18 @@ class Evaluator:
         # the network's leading dims: [seed, episode] for stacked seeds, [episode] for one
         # seed (an unstacked network, Atari's CNN, reads a plain batch)
         lead = (n, k) if n > 1 else (k,)
-        obs = [env.reset(seed=self.seeds[j // k] + 1000 * index + j % k)[0]
-               for j, env in enumerate(self.envs)]  # fmt: skip
-        returns = [math.nan] * len(self.envs)
-        running = [True] * len(self.envs)
+        envs, stacked = self.inner, self.stacked
+        if stacked is not None:
+            stacked.load()
+        raw = [env.reset(seed=self.seeds[j // k] + 1000 * index + j % k)[0]
+               for j, env in enumerate(envs)]  # fmt: skip
+        raw = np.stack(raw)
+        returns = [math.nan] * len(envs)
+        running = [True] * len(envs)
         # the weights of this moment (the known networks), else one trace kept
         module = inference_function(self.net.module)
         while any(running):
-            obs_t = torch.from_numpy(np.stack(obs))
+            obs_t = torch.from_numpy(raw if stacked is None else stacked(raw))
             obs_t = obs_t.float() if obs_t.is_floating_point() else obs_t
             obs_t = obs_t.reshape(*lead, *obs_t.shape[1:])
             if module is None:  # traced once, for the stacked observations
@@ -85,10 +106,12 @@ class Evaluator:
             # the mode: loc of the Gaussian, the most likely action of a categorical
             mode = head.argmax(-1) if self.discrete else head
             actions = mode.reshape(n * k, *mode.shape[len(lead) :]).numpy()
-            for j, env in enumerate(self.envs):
+            if self.action_bounds is not None:
+                actions = np.clip(actions, *self.action_bounds)  # ClipAction's, at once
+            for j, env in enumerate(envs):
                 if not running[j]:
                     continue
-                obs[j], _, terminated, truncated, info = env.step(actions[j])
+                raw[j], _, terminated, truncated, info = env.step(actions[j])
                 if terminated or truncated:
                     running[j] = False
                     returns[j] = float(info.get("raw_return", math.nan))
