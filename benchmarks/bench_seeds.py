@@ -14,7 +14,8 @@ least 4x, bar 3x), solo / SB3 and batched / SB3 (bar 6x). Then, from the batched
 ``metrics.csv``, where its time goes (collection, preparation: GAE and bounds, update,
 evaluation), and a collection-only comparison of this project's ``GymCollector``
 against TorchRL's ``Collector`` over a ``SerialEnv`` of the same N environments, with the
-same stacked actor.
+same stacked actor; and, where envpool is installed, EnvPool's batched step and dynamics
+against gymnasium's (not the collector's: see benchmarks/README.md).
 
     python benchmarks/bench_seeds.py --frames 40960 --seeds 10 --repeats 2
 
@@ -112,6 +113,67 @@ def collection_only(n: int, steps: int) -> tuple[float, float]:
     return fast_fps, torchrl_fps
 
 
+def envpool_check(n: int, steps: int, rounds: int = 5) -> None:
+    """EnvPool against gymnasium on HalfCheetah-v5, when envpool is installed: the step of
+    ``n`` environments (EnvPool's one call, one thread, against ``n`` bare gymnasium envs
+    stepped in Python, and the bare ``mj_step``), interleaved rounds, median; then the
+    dynamics, from the same initial state (reset noise 0 in both: EnvPool sets no state)
+    and the same random actions, 1,000 steps: the largest observation difference at step
+    10 and over the run, and the first step where it exceeds 1e-6."""
+    try:
+        import envpool
+    except ImportError:
+        print("EnvPool: not installed (pip install envpool), not measured")
+        return
+    import gymnasium as gym
+    import mujoco
+    import numpy as np
+
+    pool = envpool.make_gymnasium("HalfCheetah-v5", num_envs=n, seed=0, num_threads=1)
+    pool.reset()
+    envs = [gym.make("HalfCheetah-v5", disable_env_checker=True) for _ in range(n)]
+    for i, env in enumerate(envs):
+        env.reset(seed=i)
+    action = np.random.default_rng(0).uniform(-1, 1, (n, 6))
+
+    def pooled():
+        for _ in range(steps):
+            pool.step(action)
+
+    def python():
+        for _ in range(steps):
+            for env, a in zip(envs, action):
+                if any(env.step(a)[2:4]):
+                    env.reset()
+
+    def physics():
+        for _ in range(steps):
+            for env in envs:
+                mujoco.mj_step(env.unwrapped.model, env.unwrapped.data, nstep=5)
+
+    times = {"EnvPool": [], "gymnasium": [], "mj_step": []}
+    for _ in range(rounds):
+        for name, fn in zip(times, (pooled, python, physics)):
+            t = time.perf_counter()
+            fn()
+            times[name].append((time.perf_counter() - t) / steps / n * 1e6)
+    print(f"EnvPool {envpool.__version__}, HalfCheetah-v5, {n} envs, one thread, us per "
+          "environment step (median of interleaved rounds): "
+          + ", ".join(f"{k} {statistics.median(v):.0f}" for k, v in times.items()))  # fmt: skip
+    one = envpool.make_gymnasium("HalfCheetah-v5", num_envs=1, seed=0, reset_noise_scale=0.0)
+    ref = gym.make("HalfCheetah-v5", disable_env_checker=True, reset_noise_scale=0.0)
+    one.reset()
+    ref.reset(seed=0)
+    rng, errors = np.random.default_rng(1), []
+    for _ in range(1000):
+        a = rng.uniform(-1, 1, 6)
+        errors.append(float(np.abs(one.step(a[None])[0][0] - ref.step(a)[0]).max()))
+    above = next((i + 1 for i, e in enumerate(errors) if e > 1e-6), None)
+    print(f"EnvPool vs gymnasium dynamics, same initial state and actions: largest observation "
+          f"difference {errors[9]:.1e} at step 10, {max(errors):.1e} over 1,000 steps, above "
+          f"1e-6 from step {above}")  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=40960, help="frames per seed")
@@ -170,6 +232,7 @@ def main() -> None:
     print(f"collection only, {args.seeds} envs x {steps} steps, stacked actor: GymCollector "
           f"{fast:.0f} frames/s, TorchRL Collector over SerialEnv {slow:.0f} frames/s "
           f"({fast / slow:.2f}x)")  # fmt: skip
+    envpool_check(args.seeds, steps)
 
 
 if __name__ == "__main__":
