@@ -24,7 +24,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import ProbabilisticTensorDictModule, TensorDictModule
 from torchrl.collectors import BaseCollector
 
-from torchrl_trgppo.experiments.envs import BaselinesNormalize, StackedNormalize
+from torchrl_trgppo.experiments.envs import below_normalization
 from torchrl_trgppo.experiments.models import inference_function
 
 __all__ = ["GymCollector", "TorchRLCollector", "make_torchrl_env", "split_actor", "traced"]
@@ -141,21 +141,9 @@ class GymCollector(BaseCollector):
         space = self.envs[0].action_space
         self.discrete = isinstance(space, gym.spaces.Discrete)
         self._param_keys = list(self._net.out_keys)
-        # Baselines' normalisation on the stacked arrays where every environment has it:
-        # the collector steps below the wrapper (and below ClipAction, clipping at once).
-        # From two environments on: at one, numpy on one-row arrays costs more than the
-        # wrapper's Python floats (HalfCheetah rollouts, paired: 2 envs equal, 10 envs
-        # 123 -> 100 us/frame)
-        self._stacked, self._inner, self._action_bounds = None, self.envs, None
-        if len(self.envs) >= 2 and all(
-            isinstance(env, BaselinesNormalize) and env.update for env in self.envs
-        ):
-            self._stacked = StackedNormalize(self.envs)
-            self._inner = [env.env for env in self.envs]
-            if all(isinstance(env, gym.wrappers.ClipAction) for env in self._inner):
-                space = self._inner[0].env.action_space
-                self._action_bounds = (space.low, space.high)
-                self._inner = [env.env for env in self._inner]
+        # Baselines' normalisation and the action clip on the stacked arrays, the
+        # environments stepped below them (from two environments on)
+        self._stacked, self._inner, self._action_bounds = below_normalization(self.envs)
 
     # -- BaseCollector interface ---------------------------------------------------------
     def set_seed(self, seed: int | list[int], static_seed: bool = False) -> int:
@@ -270,9 +258,10 @@ class GymCollector(BaseCollector):
                 first[i] = env.reset()[0]
         if stacked is not None:  # the wrappers' normalisation, in their order
             done = terminated[:, t, 0] | truncated[:, t, 0]
-            reset = np.stack([first[i] for i in sorted(first)]) if first else None
+            # first holds the finished environments in ascending order, as step wants
+            reset = np.stack(list(first.values())) if first else None
             obs, rewards, reset = stacked.step(obs, rewards, done, reset)
-            first = dict(zip(sorted(first), reset)) if first else {}
+            first = dict(zip(first, reset)) if first else {}
         reward[:, t, 0] = rewards
         next_buf[:, t] = obs
         for i, o in first.items():

@@ -26,6 +26,7 @@ __all__ = [
     "FrozenStackedNormalize",
     "RawReturn",
     "StackedNormalize",
+    "below_normalization",
     "episode_state",
     "frozen_normalization_view",
     "load_episode_state",
@@ -333,6 +334,31 @@ class FrozenStackedNormalize:
             return obs
         out = (obs - self.mean) / self.std
         return np.minimum(np.maximum(out, -self.clip, out=out), self.clip, out=out)
+
+
+def below_normalization(envs: list[gym.Env], frozen: bool = False):
+    """How to step ``envs`` with their normalisation (and ``ClipAction``'s clip) done on
+    the stacked arrays: ``(normalize, inner, action_bounds)``.
+
+    From two environments on, where every one ends in an (updating, or with ``frozen`` a
+    frozen-view) :class:`BaselinesNormalize`: ``normalize`` is a :class:`StackedNormalize`
+    (a :class:`FrozenStackedNormalize`), ``inner`` the environments below the wrapper and
+    below ``ClipAction`` where all have it, and ``action_bounds`` the ``(low, high)`` to
+    clip all actions with at once (else ``None``). Otherwise ``(None, envs, None)``: at
+    one environment numpy on one-row arrays costs more than the wrapper's Python floats
+    (HalfCheetah rollouts, paired: 2 environments equal, 10 environments 123 -> 100 us
+    per frame).
+    """
+    if len(envs) < 2 or not all(
+        isinstance(env, BaselinesNormalize) and env.update != frozen for env in envs
+    ):
+        return None, envs, None
+    normalize = FrozenStackedNormalize(envs) if frozen else StackedNormalize(envs)
+    inner, bounds = [env.env for env in envs], None
+    if all(isinstance(env, gym.wrappers.ClipAction) for env in inner):
+        space = inner[0].env.action_space
+        inner, bounds = [env.env for env in inner], (space.low, space.high)
+    return normalize, inner, bounds
 
 
 def share_normalization(envs: list[gym.Env]) -> None:

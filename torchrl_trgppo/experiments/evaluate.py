@@ -13,15 +13,13 @@ from __future__ import annotations
 
 import math
 
-import gymnasium as gym
 import numpy as np
 import torch
 
 from torchrl_trgppo.experiments.collector import split_actor, traced
 from torchrl_trgppo.experiments.envs import (
-    BaselinesNormalize,
     EnvSpec,
-    FrozenStackedNormalize,
+    below_normalization,
     frozen_normalization_view,
     make_gym_env,
 )
@@ -65,16 +63,9 @@ class Evaluator:
         self.seeds = list(seeds)
         self.episodes = episodes
         self.discrete = not hasattr(self.envs[0].action_space, "low")
-        # the normalisation (and ClipAction's clip) on the stacked arrays where every
-        # environment has it, the environments stepped below the wrappers
-        self.stacked, self.inner, self.action_bounds = None, self.envs, None
-        if len(self.envs) >= 2 and all(isinstance(e, BaselinesNormalize) for e in self.envs):
-            self.stacked = FrozenStackedNormalize(self.envs)
-            self.inner = [env.env for env in self.envs]
-            if all(isinstance(env, gym.wrappers.ClipAction) for env in self.inner):
-                space = self.inner[0].env.action_space
-                self.action_bounds = (space.low, space.high)
-                self.inner = [env.env for env in self.inner]
+        # the normalisation and the action clip on the stacked arrays, the environments
+        # stepped below them (from two environments on)
+        self.stacked, self.inner, self.action_bounds = below_normalization(self.envs, frozen=True)
 
     @torch.no_grad()
     def __call__(self, index: int) -> list[float]:
