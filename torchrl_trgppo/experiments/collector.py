@@ -26,6 +26,7 @@ from torchrl.collectors import BaseCollector
 
 from torchrl_trgppo.experiments.envs import below_normalization
 from torchrl_trgppo.experiments.models import inference_function
+from torchrl_trgppo.experiments.stacked_mujoco import stacked_mujoco
 
 __all__ = ["GymCollector", "TorchRLCollector", "make_torchrl_env", "split_actor", "traced"]
 
@@ -72,7 +73,10 @@ class GymCollector(BaseCollector):
     project's (else a ``torch.jit.trace``). From two environments on, where every one
     ends in :class:`~torchrl_trgppo.experiments.envs.BaselinesNormalize`, the collector
     steps them below it (and below ``ClipAction``) and normalises the stacked arrays
-    with :class:`~torchrl_trgppo.experiments.envs.StackedNormalize`: the same values.
+    with :class:`~torchrl_trgppo.experiments.envs.StackedNormalize`, and the MuJoCo tasks
+    :class:`~torchrl_trgppo.experiments.stacked_mujoco.StackedMujoco` takes step with
+    gymnasium's physics and their observations and rewards on the stacked arrays: the
+    same values, bit for bit.
 
     Args:
         env_fns: one callable per environment returning a (seeded) gymnasium env; with
@@ -144,6 +148,8 @@ class GymCollector(BaseCollector):
         # Baselines' normalisation and the action clip on the stacked arrays, the
         # environments stepped below them (from two environments on)
         self._stacked, self._inner, self._action_bounds = below_normalization(self.envs)
+        # and there, the supported MuJoCo tasks' step on the stacked arrays too
+        self._physics = None if self._stacked is None else stacked_mujoco(self._inner)
 
     # -- BaseCollector interface ---------------------------------------------------------
     def set_seed(self, seed: int | list[int], static_seed: bool = False) -> int:
@@ -244,18 +250,26 @@ class GymCollector(BaseCollector):
         envs = self.envs if stacked is None else self._inner
         if stacked is not None and self._action_bounds is not None:
             action = np.clip(action, *self._action_bounds)  # ClipAction's, for all at once
-        obs = np.empty_like(next_buf[:, t])
-        rewards = np.empty(len(envs), np.float64)  # the raw rewards, before float32
         first = {}
-        for i, env in enumerate(envs):
-            o, r, term, trunc, info = env.step(action[i])
-            obs[i] = o
-            rewards[i] = r
-            terminated[i, t, 0] = term
-            truncated[i, t, 0] = trunc
-            ep_return[i, t, 0] = info["raw_return"]
-            if term or trunc:  # the last observation is stored, the next episode starts
-                first[i] = env.reset()[0]
+        if self._physics is not None:  # gymnasium's step, on the stacked arrays
+            obs, rewards, term, trunc, ret = self._physics.step(action)
+            terminated[:, t, 0] = term
+            truncated[:, t, 0] = trunc
+            ep_return[:, t, 0] = ret
+            for i in np.flatnonzero(term | trunc):
+                first[i] = self._physics.reset(i)
+        else:
+            obs = np.empty_like(next_buf[:, t])
+            rewards = np.empty(len(envs), np.float64)  # the raw rewards, before float32
+            for i, env in enumerate(envs):
+                o, r, term, trunc, info = env.step(action[i])
+                obs[i] = o
+                rewards[i] = r
+                terminated[i, t, 0] = term
+                truncated[i, t, 0] = trunc
+                ep_return[i, t, 0] = info["raw_return"]
+                if term or trunc:  # the last observation is stored, the next episode starts
+                    first[i] = env.reset()[0]
         if stacked is not None:  # the wrappers' normalisation, in their order
             done = terminated[:, t, 0] | truncated[:, t, 0]
             # first holds the finished environments in ascending order, as step wants
@@ -285,6 +299,8 @@ class GymCollector(BaseCollector):
         module = self._policy_fn()
         if self._stacked is not None:
             self._stacked.load()
+        if self._physics is not None:
+            self._physics.load()
         obs = self._obs
         floating = np.issubdtype(obs.dtype, np.floating)
         # the per-step writes go through numpy views of the buffers: a numpy assignment
@@ -310,6 +326,8 @@ class GymCollector(BaseCollector):
             obs = self._step(action_np, t, next_buf, reward, terminated, truncated, ep_return)
         if self._stacked is not None:
             self._stacked.store()
+        if self._physics is not None:
+            self._physics.store()
         self._obs = obs
 
         td = TensorDict(

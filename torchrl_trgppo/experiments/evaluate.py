@@ -24,6 +24,7 @@ from torchrl_trgppo.experiments.envs import (
     make_gym_env,
 )
 from torchrl_trgppo.experiments.models import inference_function
+from torchrl_trgppo.experiments.stacked_mujoco import stacked_mujoco
 
 __all__ = ["Evaluator"]
 
@@ -66,6 +67,8 @@ class Evaluator:
         # the normalisation and the action clip on the stacked arrays, the environments
         # stepped below them (from two environments on)
         self.stacked, self.inner, self.action_bounds = below_normalization(self.envs, frozen=True)
+        # and there, the supported MuJoCo tasks' step on the stacked arrays too
+        self.physics = None if self.stacked is None else stacked_mujoco(self.inner)
 
     @torch.no_grad()
     def __call__(self, index: int) -> list[float]:
@@ -81,10 +84,13 @@ class Evaluator:
                for j, env in enumerate(envs)]  # fmt: skip
         raw = np.stack(raw)
         returns = [math.nan] * len(envs)
-        running = [True] * len(envs)
+        running = np.ones(len(envs), bool)
+        physics = self.physics
+        if physics is not None:
+            physics.load()  # the counters the resets zeroed
         # the weights of this moment (the known networks), else one trace kept
         module = inference_function(self.net.module)
-        while any(running):
+        while running.any():
             obs_t = torch.from_numpy(raw if stacked is None else stacked(raw))
             obs_t = obs_t.float() if obs_t.is_floating_point() else obs_t
             obs_t = obs_t.reshape(*lead, *obs_t.shape[1:])
@@ -99,13 +105,22 @@ class Evaluator:
             actions = mode.reshape(n * k, *mode.shape[len(lead) :]).numpy()
             if self.action_bounds is not None:
                 actions = np.clip(actions, *self.action_bounds)  # ClipAction's, at once
-            for j, env in enumerate(envs):
-                if not running[j]:
-                    continue
-                raw[j], _, terminated, truncated, info = env.step(actions[j])
-                if terminated or truncated:
-                    running[j] = False
-                    returns[j] = float(info.get("raw_return", math.nan))
+            if physics is not None:  # gymnasium's step, on the stacked arrays
+                obs, _, terminated, truncated, ret = physics.step(actions, running)
+                raw[running] = obs[running]
+                ended = np.flatnonzero(running & (terminated | truncated))
+                ended = {j: float(ret[j]) for j in ended}
+            else:
+                ended = {}
+                for j in np.flatnonzero(running):
+                    raw[j], _, terminated, truncated, info = envs[j].step(actions[j])
+                    if terminated or truncated:
+                        ended[j] = float(info.get("raw_return", math.nan))
+            for j, episode_return in ended.items():
+                running[j] = False
+                returns[j] = episode_return
+        if physics is not None:
+            physics.store()
         return [float(np.mean(returns[j * k : (j + 1) * k])) for j in range(n)]
 
     def close(self) -> None:
