@@ -102,14 +102,21 @@ def _inverted_pendulum(env, before, qpos, qvel, actions, dt):
     return obs, (~terminated).astype(np.float64), terminated
 
 
-# the tasks by gymnasium's class name (the class itself is imported only where it is used)
+# the tasks by gymnasium's module and class: the -v5 versions (gymnasium gives a task a
+# new version whenever its step changes)
 _TASKS = {
-    "HalfCheetahEnv": _half_cheetah,
-    "HopperEnv": _hopper,
-    "Walker2dEnv": _walker2d,
-    "SwimmerEnv": _swimmer,
-    "InvertedPendulumEnv": _inverted_pendulum,
+    ("gymnasium.envs.mujoco.half_cheetah_v5", "HalfCheetahEnv"): _half_cheetah,
+    ("gymnasium.envs.mujoco.hopper_v5", "HopperEnv"): _hopper,
+    ("gymnasium.envs.mujoco.walker2d_v5", "Walker2dEnv"): _walker2d,
+    ("gymnasium.envs.mujoco.swimmer_v5", "SwimmerEnv"): _swimmer,
+    ("gymnasium.envs.mujoco.inverted_pendulum_v5", "InvertedPendulumEnv"): _inverted_pendulum,
 }
+
+
+def _task_key(task) -> tuple[str, str]:
+    return type(task).__module__, type(task).__name__
+
+
 # the task attributes a step reads: environments that differ in one cannot share a step
 _PARAMETERS = (
     "frame_skip",
@@ -132,7 +139,7 @@ def _chain(env):
     if type(order) is not gym.wrappers.OrderEnforcing:
         return None
     task = order.env
-    if isinstance(task, gym.Wrapper) or type(task).__name__ not in _TASKS:
+    if isinstance(task, gym.Wrapper) or _task_key(task) not in _TASKS:
         return None
     if getattr(task, "render_mode", None) is not None or env.env._max_episode_steps is None:
         return None
@@ -178,7 +185,7 @@ class StackedMujoco:
         self._limits = [c[1] for c in chains]
         tasks = [c[2] for c in chains]
         self._task = tasks[0]
-        self._step_task = _TASKS[type(self._task).__name__]
+        self._step_task = _TASKS[_task_key(self._task)]
         self._physics = [(t.model, t.data) for t in tasks]
         self._frame_skip = int(self._task.frame_skip)
         self._dt = np.array([t.dt for t in tasks])
