@@ -59,8 +59,10 @@ def time_split(run_dir: Path) -> dict[str, float]:
     return split
 
 
-def collection_only(n: int, steps: int) -> tuple[float, float]:
-    """Frames/s of GymCollector and of TorchRL's Collector over a SerialEnv, N envs."""
+def collection_only(n: int, steps: int, rounds: int = 3) -> tuple[float, float, float]:
+    """Frames/s of GymCollector (the median of ``rounds`` rollouts), of GymCollector with
+    gymnasium's own step for every environment (``stacked_step=False``, rounds interleaved
+    with the first's) and of TorchRL's Collector over a SerialEnv, N envs."""
     import torch
     from torchrl.collectors import Collector
     from torchrl.envs import SerialEnv
@@ -75,12 +77,23 @@ def collection_only(n: int, steps: int) -> tuple[float, float]:
     actor, _, gens = build_seed_actor_critic(
         list(range(n)), probe.observation_space.shape, probe.action_space
     )
-    fast = GymCollector([lambda s=s: make_gym_env(spec, s) for s in range(n)], actor,
-                        steps * n, num_seeds=n, generators=gens)  # fmt: skip
-    fast.rollout()  # tracing
-    t = time.perf_counter()
-    fast.rollout()
-    fast_fps = steps * n / (time.perf_counter() - t)
+
+    def collector(stacked: bool) -> GymCollector:
+        fns = [lambda s=s: make_gym_env(spec, s) for s in range(n)]
+        return GymCollector(fns, actor, steps * n, num_seeds=n, generators=gens,
+                            stacked_step=stacked)  # fmt: skip
+
+    fast, gym_step = collector(True), collector(False)
+    times = {fast: [], gym_step: []}
+    for coll in times:
+        coll.rollout()  # a warm one
+    for _ in range(rounds):
+        for coll in times:
+            t = time.perf_counter()
+            coll.rollout()
+            times[coll].append(time.perf_counter() - t)
+    fast_fps, gym_fps = (steps * n / statistics.median(v) for v in times.values())
+    gym_step.shutdown()
     profile = cProfile.Profile()
     profile.runcall(fast.rollout)
     stats = pstats.Stats(profile).stats
@@ -110,7 +123,7 @@ def collection_only(n: int, steps: int) -> tuple[float, float]:
     next(it)
     torchrl_fps = steps * n / (time.perf_counter() - t)
     coll.shutdown()
-    return fast_fps, torchrl_fps
+    return fast_fps, gym_fps, torchrl_fps
 
 
 def envpool_check(n: int, steps: int, rounds: int = 5) -> None:
@@ -228,10 +241,11 @@ def main() -> None:
         total = sum(sp.values())
         parts = ", ".join(f"{k[:-2]} {v / total:.0%}" for k, v in sp.items())
         print(f"time in the loop, {name} (iterations 2+): {parts}")
-    fast, slow = collection_only(args.seeds, steps)
+    fast, gym_step, slow = collection_only(args.seeds, steps)
     print(f"collection only, {args.seeds} envs x {steps} steps, stacked actor: GymCollector "
-          f"{fast:.0f} frames/s, TorchRL Collector over SerialEnv {slow:.0f} frames/s "
-          f"({fast / slow:.2f}x)")  # fmt: skip
+          f"{fast:.0f} frames/s; with gymnasium's own step (stacked_step=False) "
+          f"{gym_step:.0f} ({fast / gym_step:.2f}x); TorchRL Collector over SerialEnv "
+          f"{slow:.0f} frames/s ({fast / slow:.2f}x)")  # fmt: skip
     envpool_check(args.seeds, steps)
 
 

@@ -99,3 +99,46 @@ def test_wrong_action_shape_names_the_argument():
     physics = stacked_mujoco(envs)
     with pytest.raises(ValueError, match="actions"):
         physics.step(np.zeros((2, 5), np.float32))
+
+
+@pytest.mark.parametrize(("task", "paper"), [("Hopper-v5", False), ("HalfCheetah-v5", True)])
+def test_collector_and_evaluator_are_gymnasiums_bit_for_bit(task, paper):
+    """Whole rollouts (2 seeds x 2 environments with shared statistics, both protocols'
+    settings) and evaluation returns with StackedMujoco equal gymnasium's own step's."""
+    import torch
+
+    from torchrl_trgppo.experiments.collector import GymCollector
+    from torchrl_trgppo.experiments.envs import normalization_state, share_normalization
+    from torchrl_trgppo.experiments.evaluate import Evaluator
+    from torchrl_trgppo.experiments.models import build_seed_actor_critic
+
+    spec = EnvSpec(task, clip_action=not paper, reset_return_at_done=not paper)
+    probe = make_gym_env(spec, 0)
+    out = {}
+    for stacked in (True, False):
+        actor, _, gens = build_seed_actor_critic([0, 1], probe.observation_space.shape,
+                                                 probe.action_space)  # fmt: skip
+        # 2 batches of 600 steps per environment: past HalfCheetah's 1000-step limit
+        coll = GymCollector([lambda i=i: make_gym_env(spec, i) for i in range(4)], actor, 2400,
+                            num_seeds=2, generators=gens, stacked_step=stacked)  # fmt: skip
+        assert (coll.physics is not None) == stacked
+        share_normalization(coll.envs[:2])
+        share_normalization(coll.envs[2:])
+        batches = [coll.rollout() for _ in range(2)]
+        evaluator = Evaluator(spec, actor, coll.envs[::2], [0, 1], episodes=2)
+        if not stacked:
+            evaluator.physics = None
+        returns = [evaluator(i) for i in range(2)]
+        states = [(episode_state(e), normalization_state(e)) for e in coll.envs]
+        out[stacked] = batches, returns, states
+    (b1, r1, s1), (b2, r2, s2) = out[True], out[False]
+    assert int(sum(b["next", "done"].sum() for b in b1)) > 0  # episode ends in the batches
+    for x, y in zip(b1, b2):
+        assert set(x.keys(True, True)) == set(y.keys(True, True))
+        for key in x.keys(True, True):
+            assert torch.equal(x[key], y[key]), key
+    assert r1 == r2
+    for (ea, na), (eb, nb) in zip(s1, s2):
+        assert ea["mujoco"].equal(eb["mujoco"]) and ea["raw_return"] == eb["raw_return"]
+        assert ea["elapsed_steps"] == eb["elapsed_steps"] and ea["norm_ret"] == eb["norm_ret"]
+        assert all(torch.equal(na[k], nb[k]) for k in na)

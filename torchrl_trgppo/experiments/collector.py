@@ -93,6 +93,13 @@ class GymCollector(BaseCollector):
         generators: with ``num_seeds``, one ``torch.Generator`` per seed for its action
             noise (without: the global generator).
         seeds: with ``num_seeds``, the seeds' first reset seeds (default ``seed + k``).
+        stacked_step: take :class:`~torchrl_trgppo.experiments.stacked_mujoco.StackedMujoco`
+            where it applies (the default); ``False`` steps every environment through
+            gymnasium's own chain (the same values, slower: for comparison).
+
+    Attributes:
+        physics: the :class:`~torchrl_trgppo.experiments.stacked_mujoco.StackedMujoco`
+            stepping the environments, or ``None`` (gymnasium's own step).
 
     Yields:
         TensorDicts of batch shape ``[num_envs, steps]`` (time last), or
@@ -110,6 +117,7 @@ class GymCollector(BaseCollector):
         num_seeds: int | None = None,
         generators: list[torch.Generator] | None = None,
         seeds: list[int] | None = None,
+        stacked_step: bool = True,
     ):
         super().__init__()
         if frames_per_batch % len(env_fns):
@@ -149,7 +157,8 @@ class GymCollector(BaseCollector):
         # environments stepped below them (from two environments on)
         self._stacked, self._inner, self._action_bounds = below_normalization(self.envs)
         # and there, the supported MuJoCo tasks' step on the stacked arrays too
-        self._physics = None if self._stacked is None else stacked_mujoco(self._inner)
+        use = stacked_step and self._stacked is not None
+        self.physics = stacked_mujoco(self._inner) if use else None
 
     # -- BaseCollector interface ---------------------------------------------------------
     def set_seed(self, seed: int | list[int], static_seed: bool = False) -> int:
@@ -251,13 +260,13 @@ class GymCollector(BaseCollector):
         if stacked is not None and self._action_bounds is not None:
             action = np.clip(action, *self._action_bounds)  # ClipAction's, for all at once
         first = {}
-        if self._physics is not None:  # gymnasium's step, on the stacked arrays
-            obs, rewards, term, trunc, ret = self._physics.step(action)
+        if self.physics is not None:  # gymnasium's step, on the stacked arrays
+            obs, rewards, term, trunc, ret = self.physics.step(action)
             terminated[:, t, 0] = term
             truncated[:, t, 0] = trunc
             ep_return[:, t, 0] = ret
             for i in np.flatnonzero(term | trunc):
-                first[i] = self._physics.reset(i)
+                first[i] = self.physics.reset(i)
         else:
             obs = np.empty_like(next_buf[:, t])
             rewards = np.empty(len(envs), np.float64)  # the raw rewards, before float32
@@ -299,8 +308,8 @@ class GymCollector(BaseCollector):
         module = self._policy_fn()
         if self._stacked is not None:
             self._stacked.load()
-        if self._physics is not None:
-            self._physics.load()
+        if self.physics is not None:
+            self.physics.load()
         obs = self._obs
         floating = np.issubdtype(obs.dtype, np.floating)
         # the per-step writes go through numpy views of the buffers: a numpy assignment
@@ -326,8 +335,8 @@ class GymCollector(BaseCollector):
             obs = self._step(action_np, t, next_buf, reward, terminated, truncated, ep_return)
         if self._stacked is not None:
             self._stacked.store()
-        if self._physics is not None:
-            self._physics.store()
+        if self.physics is not None:
+            self.physics.store()
         self._obs = obs
 
         td = TensorDict(
