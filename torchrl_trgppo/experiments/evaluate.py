@@ -37,7 +37,10 @@ class Evaluator:
     forward of an actor with a leading seed dimension serves them all; each keeps its own
     episode until it ends. An episode is reset with the seed it would have had played
     after the one before it on one environment, so batching changes no return (up to the
-    float rounding of a larger batched product).
+    float rounding of a larger batched product). From two environments on, the
+    normalisation runs on the stacked observations, and the MuJoCo tasks
+    :class:`~torchrl_trgppo.experiments.stacked_mujoco.StackedMujoco` takes step there too
+    (attribute ``physics``; ``None``: gymnasium's own step), with the same values.
 
     Args:
         spec: the task.
