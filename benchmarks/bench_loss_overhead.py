@@ -34,6 +34,7 @@ from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 
 from torchrl_trgppo import KLToClip, TRGClipPPOLoss
+from torchrl_trgppo.experiments.step import inductor_cache_per_capability
 
 OBS, ACT, BATCH, MB = 17, 6, 2048, 64
 UPDATES_PER_BATCH = 10 * BATCH // MB
@@ -119,6 +120,7 @@ def main(argv=None) -> None:
         "TRGClipPPOLoss + KLToClip, statistics": (trg_stats, bounded),
     }
     if not args.no_compile:
+        inductor_cache_per_capability()  # the app's cache folder for this CPU capability
         ppo_c = ClipPPOLoss(actor, critic, clip_epsilon=0.2, **common)
         trg_c = TRGClipPPOLoss(actor, critic, clip_epsilon=0.2, validate=False, **common)
         cases["ClipPPOLoss, compiled"] = (torch.compile(ppo_c, fullgraph=True), plain)

@@ -35,7 +35,11 @@ from torch import nn
 
 from torchrl_trgppo.experiments.cli import register_configs
 from torchrl_trgppo.experiments.config import CONFIG_DIR
-from torchrl_trgppo.experiments.step import MinibatchStep, seed_means
+from torchrl_trgppo.experiments.step import (
+    MinibatchStep,
+    inductor_cache_per_capability,
+    seed_means,
+)
 from torchrl_trgppo.experiments.trainer import Trainer
 
 MB = 64
@@ -46,6 +50,7 @@ class CompiledLossStep(MinibatchStep):
 
     def __init__(self, loss, optim, num_seeds, max_grad_norm):
         super().__init__(loss, optim, num_seeds, max_grad_norm, compile=False)
+        inductor_cache_per_capability()
         self.compiled_loss = torch.compile(loss)
 
     def __call__(self, minibatch):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import os
 
 import pytest
 import torch
@@ -82,3 +83,21 @@ def test_compile_needs_one_adam_group():
     net = torch.nn.Linear(2, 2)
     with pytest.raises(TypeError, match=r"compile=true steps a torch\.optim\.Adam"):
         MinibatchStep(net, torch.optim.SGD(net.parameters(), lr=0.1), 1, 0.5, compile=True)
+
+
+def test_inductor_cache_per_capability(monkeypatch):
+    from torchrl_trgppo.experiments.step import inductor_cache_per_capability
+
+    monkeypatch.delenv("TORCHINDUCTOR_CACHE_DIR", raising=False)
+    folder = inductor_cache_per_capability()
+    assert inductor_cache_per_capability() == folder  # called again: the same folder
+    capability = torch.backends.cpu.get_cpu_capability().lower()
+    assert folder.endswith(f"_{capability}") and "torchinductor_" in folder
+    assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == folder
+    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", default_cache_dir())  # as torch._dynamo sets it
+    assert inductor_cache_per_capability() == folder
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", "/somewhere/else")
+    assert inductor_cache_per_capability() is None  # the user's folder stays
+    assert os.environ["TORCHINDUCTOR_CACHE_DIR"] == "/somewhere/else"

@@ -23,12 +23,43 @@ optimizer stays a ``torch.optim.Adam`` with its own state, so checkpoints are th
 
 from __future__ import annotations
 
+import os
+
 import torch
 from torch import nn
 from torch.func import functional_call, grad_and_value
 from torch.optim.adam import adam
 
-__all__ = ["MinibatchStep", "clip_grad_norm_per_seed_", "clipped_per_seed", "seed_means"]
+__all__ = [
+    "MinibatchStep",
+    "clip_grad_norm_per_seed_",
+    "clipped_per_seed",
+    "inductor_cache_per_capability",
+    "seed_means",
+]
+
+
+def inductor_cache_per_capability() -> str | None:
+    """Point inductor's on-disk cache at a folder of this CPU capability's own (the default
+    folder with ``_avx512``, ``_avx2``, ... appended), unless ``TORCHINDUCTOR_CACHE_DIR``
+    names another folder than the default (importing ``torch._dynamo`` sets it to the
+    default); returns the folder, or ``None`` where the user's folder stays.
+
+    torch 2.13's cache key leaves out the vector width inductor writes its CPU kernels for,
+    which follows ``ATEN_CPU_CAPABILITY``: a graph cached by a run on an AVX-512 machine and
+    loaded by one under ``ATEN_CPU_CAPABILITY=avx2`` builds the 16-wide kernel code with
+    8-wide vectors (measured here: ``tests/test_loss.py``'s compiled loss 11% off, then a
+    segmentation fault). One folder per ``torch.backends.cpu.get_cpu_capability()`` keeps
+    them apart. Inductor reads the variable at its first compilation: call this before.
+    """
+    from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+
+    default = os.path.abspath(default_cache_dir())
+    folder = f"{default}_{torch.backends.cpu.get_cpu_capability().lower()}"
+    if os.environ.get("TORCHINDUCTOR_CACHE_DIR", default) not in (default, folder):
+        return None
+    os.environ["TORCHINDUCTOR_CACHE_DIR"] = folder
+    return folder
 
 
 def seed_means(out, num_seeds: int) -> dict[str, torch.Tensor]:
@@ -119,6 +150,7 @@ class MinibatchStep:
             # a recompilation (a Python float is a constant of the graph)
             self.lr = torch.tensor(float(group["lr"]))
             self.gradients = grad_and_value(self._total_loss, has_aux=True)
+            inductor_cache_per_capability()
             self.graph = torch.compile(self._graph_step)
 
     def __call__(self, minibatch) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
