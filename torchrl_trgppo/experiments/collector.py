@@ -73,10 +73,10 @@ class GymCollector(BaseCollector):
     project's (else a ``torch.jit.trace``). From two environments on, where every one
     ends in :class:`~torchrl_trgppo.experiments.envs.BaselinesNormalize`, the collector
     steps them below it (and below ``ClipAction``) and normalises the stacked arrays
-    with :class:`~torchrl_trgppo.experiments.envs.StackedNormalize`, and the MuJoCo tasks
-    :class:`~torchrl_trgppo.experiments.stacked_mujoco.StackedMujoco` takes step with
-    gymnasium's physics and their observations and rewards on the stacked arrays: the
-    same values, bit for bit.
+    with :class:`~torchrl_trgppo.experiments.envs.StackedNormalize`; the MuJoCo tasks
+    :class:`~torchrl_trgppo.experiments.stacked_mujoco.StackedMujoco` supports are then
+    stepped with gymnasium's physics and their observations and rewards computed on the
+    stacked arrays: the same values, bit for bit.
 
     Args:
         env_fns: one callable per environment returning a (seeded) gymnasium env; with

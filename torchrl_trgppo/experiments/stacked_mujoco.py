@@ -43,12 +43,19 @@ def _control_cost(env, actions):
     return env._ctrl_cost_weight * np.sum(np.square(actions), axis=1)
 
 
-def _half_cheetah(env, before, qpos, qvel, actions, dt):
-    x_velocity = _forward_velocity(before, qpos, dt)
-    position = qpos[:, 1:] if env._exclude_current_positions_from_observation else qpos
-    obs = np.concatenate((position, qvel), axis=1)
-    reward = env._forward_reward_weight * x_velocity - _control_cost(env, actions)
-    return obs, reward, np.zeros(len(qpos), bool)
+def _runner(excluded: int):
+    """HalfCheetah's step (``excluded=1``: the observation leaves out x) and Swimmer's
+    (``2``: x and y; its reward reads the x of ``xy_velocity``): never terminated."""
+
+    def step(env, before, qpos, qvel, actions, dt):
+        x_velocity = _forward_velocity(before, qpos, dt)
+        exclude = env._exclude_current_positions_from_observation
+        position = qpos[:, excluded:] if exclude else qpos
+        obs = np.concatenate((position, qvel), axis=1)
+        reward = env._forward_reward_weight * x_velocity - _control_cost(env, actions)
+        return obs, reward, np.zeros(len(qpos), bool)
+
+    return step
 
 
 def _between(low, x, high):
@@ -86,15 +93,6 @@ def _walker2d(env, before, qpos, qvel, actions, dt):
     return _hopper_like(env, before, qpos, qvel, actions, dt, healthy)
 
 
-def _swimmer(env, before, qpos, qvel, actions, dt):
-    # xy_velocity = (xy_after - xy_before) / dt; the reward reads its x
-    x_velocity = _forward_velocity(before, qpos, dt)
-    position = qpos[:, 2:] if env._exclude_current_positions_from_observation else qpos
-    obs = np.concatenate((position, qvel), axis=1)
-    reward = env._forward_reward_weight * x_velocity - _control_cost(env, actions)
-    return obs, reward, np.zeros(len(qpos), bool)
-
-
 def _inverted_pendulum(env, before, qpos, qvel, actions, dt):
     obs = np.concatenate((qpos, qvel), axis=1)
     terminated = ~np.isfinite(obs).all(axis=1) | (np.abs(obs[:, 1]) > 0.2)
@@ -105,10 +103,10 @@ def _inverted_pendulum(env, before, qpos, qvel, actions, dt):
 # the tasks by gymnasium's module and class: the -v5 versions (gymnasium gives a task a
 # new version whenever its step changes)
 _TASKS = {
-    ("gymnasium.envs.mujoco.half_cheetah_v5", "HalfCheetahEnv"): _half_cheetah,
+    ("gymnasium.envs.mujoco.half_cheetah_v5", "HalfCheetahEnv"): _runner(excluded=1),
     ("gymnasium.envs.mujoco.hopper_v5", "HopperEnv"): _hopper,
     ("gymnasium.envs.mujoco.walker2d_v5", "Walker2dEnv"): _walker2d,
-    ("gymnasium.envs.mujoco.swimmer_v5", "SwimmerEnv"): _swimmer,
+    ("gymnasium.envs.mujoco.swimmer_v5", "SwimmerEnv"): _runner(excluded=2),
     ("gymnasium.envs.mujoco.inverted_pendulum_v5", "InvertedPendulumEnv"): _inverted_pendulum,
 }
 
