@@ -247,17 +247,24 @@ class Trainer:
 
     def loss_inputs(self, data):
         """The entries of a prepared batch that the loss reads: every other entry would
-        cost in each minibatch's TensorDict operations."""
+        cost in each minibatch's TensorDict operations. They come in a fixed order
+        (sorted): TorchRL's ``in_keys`` is a ``list(set(...))``, ordered by Python's
+        per-process string hashing, and the compiled step's graph takes the minibatch's
+        entries in their order, so an unsorted order would give inductor's on-disk cache
+        another key, and a fresh compilation, in most new processes."""
         if self._loss_keys is None:
             tk = self.loss.tensor_keys
             wanted = [*self.loss.in_keys, tk.advantage, tk.value_target, tk.value]
             wanted += [getattr(tk, k) for k in ("log_low", "log_high") if hasattr(tk, k)]
             present = set(data.keys(True, True))
-            self._loss_keys = [
-                k
-                for k in dict.fromkeys(wanted)
-                if k in present and not (isinstance(k, tuple) and k[0] == "next")
-            ]
+            self._loss_keys = sorted(
+                (
+                    k
+                    for k in dict.fromkeys(wanted)
+                    if k in present and not (isinstance(k, tuple) and k[0] == "next")
+                ),
+                key=lambda k: (k,) if isinstance(k, str) else tuple(k),
+            )
         return data.select(*self._loss_keys)
 
     def update(self, data) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
