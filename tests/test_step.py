@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 import os
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -55,28 +57,66 @@ def test_the_compiled_step_is_the_eager_step(tmp_path, extra):
     trainer.collector.shutdown()
     inputs = trainer.loss_inputs(data)
     steps = {}
-    for compiled in (False, True):
+    # a second compiled step with another clipping norm, built in the same process: its
+    # graph is its own (step_guards drops the guards that would tell the two apart)
+    for compiled, max_norm in ((False, 0.5), (True, 0.5), (False, 1e-3), (True, 1e-3)):
         loss = copy.deepcopy(trainer.loss)
         optim = torch.optim.Adam(loss.parameters(), lr=3e-4, eps=1e-5, fused=True)
-        steps[compiled] = MinibatchStep(loss, optim, n, 0.5, compile=compiled)
+        steps[compiled, max_norm] = MinibatchStep(loss, optim, n, max_norm, compile=compiled)
     for i in range(6):
         minibatch = inputs[:, 64 * (i % 4) : 64 * (i % 4 + 1)]
         outs = {}
-        for compiled, step in steps.items():
+        for key, step in steps.items():
             step.optim.param_groups[0]["lr"] = 3e-4 * (1 - i / 6)
-            outs[compiled] = step(minibatch)
-        (eager, eager_norm), (graph, graph_norm) = outs[False], outs[True]
-        assert eager.keys() == graph.keys() >= {"loss_objective", "loss_critic", "clip_fraction"}
-        for k in eager:
-            assert eager[k].shape == graph[k].shape == (n,)
-            torch.testing.assert_close(graph[k], eager[k], rtol=1e-5, atol=1e-6)
-        torch.testing.assert_close(graph_norm, eager_norm, rtol=1e-5, atol=1e-6)
-    for a, b in zip(steps[False].params, steps[True].params):
-        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
-    for a, b in zip(steps[False].params, steps[True].params):  # the same Adam state
-        sa, sb = steps[False].optim.state[a], steps[True].optim.state[b]
-        assert float(sa["step"]) == float(sb["step"]) == 6
-        torch.testing.assert_close(sb["exp_avg_sq"], sa["exp_avg_sq"], rtol=1e-4, atol=1e-10)
+            outs[key] = step(minibatch)
+        for max_norm in (0.5, 1e-3):
+            (eager, eager_norm), (graph, graph_norm) = outs[False, max_norm], outs[True, max_norm]
+            assert eager.keys() == graph.keys() >= {"loss_objective", "loss_critic",
+                                                    "clip_fraction"}  # fmt: skip
+            for k in eager:
+                assert eager[k].shape == graph[k].shape == (n,)
+                torch.testing.assert_close(graph[k], eager[k], rtol=1e-5, atol=1e-6)
+            torch.testing.assert_close(graph_norm, eager_norm, rtol=1e-5, atol=1e-6)
+    for max_norm in (0.5, 1e-3):
+        eager, graph = steps[False, max_norm], steps[True, max_norm]
+        for a, b in zip(eager.params, graph.params):
+            torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
+        for a, b in zip(eager.params, graph.params):  # the same Adam state
+            sa, sb = eager.optim.state[a], graph.optim.state[b]
+            assert float(sa["step"]) == float(sb["step"]) == 6
+            torch.testing.assert_close(sb["exp_avg_sq"], sa["exp_avg_sq"], rtol=1e-4, atol=1e-10)
+    # the two norms trained apart (so the second graph did clip at its own norm)
+    moved = [(a - b).abs().max() for a, b in zip(steps[True, 0.5].params, steps[True, 1e-3].params)]
+    assert max(moved) > 1e-5
+
+
+def test_the_loss_inputs_come_in_one_order_whatever_the_hash_seed(tmp_path):
+    """TorchRL's ``in_keys`` is ordered by Python's string hashing, which changes with
+    every process; the minibatch's entries, which the compiled graph takes in their
+    order (and inductor's on-disk cache keys on), do not."""
+    script = (
+        "import sys, torch\n"
+        "from hydra import compose, initialize_config_dir\n"
+        "from torchrl_trgppo.experiments.cli import register_configs\n"
+        "from torchrl_trgppo.experiments.config import CONFIG_DIR\n"
+        "from torchrl_trgppo.experiments.trainer import Trainer\n"
+        "register_configs()\n"
+        "with initialize_config_dir(config_dir=CONFIG_DIR, version_base=None):\n"
+        f"    cfg = compose('config', overrides={[*SMALL, 'env=hopper']!r})\n"
+        "trainer = Trainer(cfg, sys.argv[1])\n"
+        "data = trainer.prepare(trainer.seed_major(next(iter(trainer.collector))))\n"
+        "print('IN_KEYS', list(trainer.loss.in_keys))\n"
+        "print('LOSS_INPUTS', list(trainer.loss_inputs(data).keys(True, True)))\n"
+    )
+    out = {}
+    for seed in ("1", "2", "3"):
+        env = {**os.environ, "PYTHONHASHSEED": seed}
+        run = subprocess.run([sys.executable, "-c", script, str(tmp_path / seed)], env=env,
+                             capture_output=True, text=True, check=True)  # fmt: skip
+        lines = [line.split(" ", 1) for line in run.stdout.splitlines()]
+        out[seed] = {k: v for k, *v in lines if k in ("IN_KEYS", "LOSS_INPUTS")}
+    assert len({str(o["IN_KEYS"]) for o in out.values()}) > 1  # TorchRL's order moves ...
+    assert len({str(o["LOSS_INPUTS"]) for o in out.values()}) == 1  # ... the minibatch's not
 
 
 def test_compile_needs_one_adam_group():

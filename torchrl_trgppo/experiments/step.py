@@ -24,6 +24,8 @@ optimizer stays a ``torch.optim.Adam`` with its own state, so checkpoints are th
 from __future__ import annotations
 
 import os
+import re
+import types
 
 import torch
 from torch import nn
@@ -36,6 +38,7 @@ __all__ = [
     "clipped_per_seed",
     "inductor_cache_per_capability",
     "seed_means",
+    "step_guards",
 ]
 
 
@@ -60,6 +63,34 @@ def inductor_cache_per_capability() -> str | None:
         return None
     os.environ["TORCHINDUCTOR_CACHE_DIR"] = folder
     return folder
+
+
+def step_guards(entries) -> list[bool]:
+    """The guards the compiled step keeps (``torch.compile``'s ``guard_filter_fn``): every
+    tensor's (shape, dtype, strides; the parameters', the minibatch's, Adam's state's),
+    the grad mode, and those on the call's arguments (the minibatch's type and keys, the
+    state lists' lengths); it drops those on the step object's attributes (the TorchRL
+    loss's module tree, the step's and Adam's constants) and on library globals (pytree
+    registrations, functions).
+
+    Why: Dynamo checks about two thousand guards before every call, most of them on the
+    loss's modules and tensordict's and torch's globals; at 64-sample minibatches that is
+    about a third of the step (measured here: 428 against 297 us per HalfCheetah step).
+    What they protect does not change in a :class:`MinibatchStep`'s life: its graph bakes
+    in the loss's settings and its own, once, and each step object has a graph of its own
+    (:class:`MinibatchStep` compiles a copy of the function's code per object, since
+    Dynamo keeps graphs per code object and no kept guard tells two steps apart). So a
+    loss changed after its step is built needs a new step.
+    """
+    return [
+        e.guard_type in ("TENSOR_MATCH", "GRAD_MODE")
+        or (
+            re.search(r"\b(minibatch|exp_avgs|exp_avg_sqs|steps)\b", e.name) is not None
+            and re.search(r"\bself\b|__import__", e.name) is None
+            and not e.is_global
+        )
+        for e in entries
+    ]
 
 
 def seed_means(out, num_seeds: int) -> dict[str, torch.Tensor]:
@@ -151,7 +182,11 @@ class MinibatchStep:
             self.lr = torch.tensor(float(group["lr"]))
             self.gradients = grad_and_value(self._total_loss, has_aux=True)
             inductor_cache_per_capability()
-            self.graph = torch.compile(self._graph_step)
+            # a code object of this step's own: Dynamo keeps its graphs per code object,
+            # and the guards step_guards keeps do not tell two steps' settings apart
+            code = MinibatchStep._graph_step.__code__.replace()
+            own = types.MethodType(types.FunctionType(code, globals(), code.co_name), self)
+            self.graph = torch.compile(own, options={"guard_filter_fn": step_guards})
 
     def __call__(self, minibatch) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
         if self.graph is None or not self.optim.state:  # Adam makes its state in step()
