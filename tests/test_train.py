@@ -180,6 +180,36 @@ def test_cli_main_job_command_shape(tmp_path):
     assert len(rows(tmp_path / "metrics.csv")) == 2
 
 
+@pytest.mark.parametrize(
+    ("body", "status", "message"),
+    [
+        ("pass", 0, ""),
+        ("sys.exit(3)", 3, ""),
+        ("sys.exit('no such run')", 1, "no such run"),  # sys.exit's message: status 1
+        # a thread the interpreter would join: its own exit, the same status
+        ("threading.Thread(target=time.sleep, args=(0.3,)).start(); sys.exit(4)", 4, ""),
+    ],
+)
+def test_the_app_exits_with_its_status_after_the_exit_handlers(body, status, message):
+    """``exit_after`` (the app's exit without the interpreter's teardown) keeps the exit
+    status, runs the ``atexit`` handlers and loses no buffered output."""
+    script = (
+        "import atexit, sys, threading, time\n"
+        "atexit.register(lambda: print('handler ran'))  # the last to run: before the imports'\n"
+        "from torchrl_trgppo.experiments.cli import exit_after\n"
+        "def main():\n"
+        "    print('buffered', end='')\n"
+        f"    {body}\n"
+        "exit_after(main)\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # stdout buffered
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         env=env, timeout=120)  # fmt: skip
+    assert out.returncode == status, out.stderr[-2000:]
+    assert out.stdout == "bufferedhandler ran\n"
+    assert message in out.stderr
+
+
 def test_same_seed_same_metrics(tmp_path):
     tables = []
     for k in range(2):

@@ -7,9 +7,12 @@ configuration to :class:`~torchrl_trgppo.experiments.trainer.Trainer` or the ban
 
 from __future__ import annotations
 
+import atexit
 import json
+import multiprocessing
 import os
 import sys
+import threading
 import warnings
 from pathlib import Path
 
@@ -24,6 +27,7 @@ from torchrl_trgppo.experiments.metrics import strict_json
 __all__ = [
     "CONFIG_DIR",
     "bandit_main",
+    "exit_after",
     "make_logger",
     "register_configs",
     "run_bandits",
@@ -131,7 +135,11 @@ def train(cfg) -> dict:
     _show_warnings(caught)
     write_hydra_record(cfg, run_dir)
     trainer.logger = make_logger(cfg, run_dir)
-    summary = trainer.run(progress=bool(cfg.progress))
+    try:
+        summary = trainer.run(progress=bool(cfg.progress))
+    finally:
+        if trainer.logger is not None:  # TensorBoard's events are written on close
+            trainer.logger.close()
     print(json.dumps(strict_json(summary), indent=2))
     print(f"run directory: {run_dir}")
     if trainer.status == "diverged":
@@ -141,11 +149,41 @@ def train(cfg) -> dict:
     return summary
 
 
+def exit_after(main) -> None:
+    """Run ``main`` and end the process with its exit status, as ``sys.exit`` does, but
+    without the interpreter's teardown where it has nothing left to do.
+
+    Why: tearing down torch, its compiler and TorchRL (freeing every module's objects)
+    takes about 2 s after a run here, a tenth of a short run's time, and writes nothing.
+    Everything a run writes is closed by then (metrics, checkpoint, summary, the TorchRL
+    logger); the ``atexit`` handlers still run (Hydra's and ``logging``'s, W&B's), then
+    stdout and stderr are flushed and the process ends with ``os._exit``. Where threads
+    the interpreter would join, or child processes, are still alive (a launcher's
+    workers), its own exit is kept. An exception other than ``SystemExit`` propagates.
+    """
+    try:
+        main()
+        status = 0
+    except SystemExit as stop:
+        status = stop.code
+    main_thread = threading.main_thread()
+    joined = [t for t in threading.enumerate() if t is not main_thread and not t.daemon]
+    if joined or multiprocessing.active_children():
+        sys.exit(status)
+    if status is not None and not isinstance(status, int):
+        print(status, file=sys.stderr)  # sys.exit's reading of a message
+        status = 1
+    atexit._run_exitfuncs()  # the handlers the interpreter's exit would run
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status or 0)
+
+
 def train_main() -> None:
     import hydra
 
     register_resolvers()
-    hydra.main(config_path=CONFIG_DIR, config_name="config", version_base=None)(train)()
+    exit_after(hydra.main(config_path=CONFIG_DIR, config_name="config", version_base=None)(train))
 
 
 def run_bandits(cfg) -> dict:
