@@ -183,8 +183,7 @@ def test_cli_main_job_command_shape(tmp_path):
 @pytest.mark.parametrize(
     ("body", "status", "message"),
     [
-        ("pass", 0, ""),
-        ("sys.exit(3)", 3, ""),
+        ("sys.exit(3)", 3, ""),  # (a return, status 0: test_cli_main_job_command_shape)
         ("sys.exit('no such run')", 1, "no such run"),  # sys.exit's message: status 1
         # a thread the interpreter would join: its own exit, the same status
         ("threading.Thread(target=time.sleep, args=(0.3,)).start(); sys.exit(4)", 4, ""),
