@@ -42,12 +42,16 @@ def test_clipping_out_of_place_is_clip_grad_norm_for_one_seed():
 
 @pytest.mark.compile
 @pytest.mark.parametrize(
-    "extra",
-    # the default (one seed) in the main suite; stacked seeds, a second compilation of
-    # about half a minute, with the slow tests
-    [["env=hopper"], pytest.param(["env=cartpole", "num_seeds=2"], marks=pytest.mark.slow)],
+    ("extra", "norms"),
+    # the default (one seed) in the main suite; stacked seeds and a second compiled step
+    # with another clipping norm, two compilations of about half a minute, with the slow
+    # tests
+    [
+        (["env=hopper"], (0.5,)),
+        pytest.param(["env=cartpole", "num_seeds=2"], (0.5, 1e-3), marks=pytest.mark.slow),
+    ],
 )
-def test_the_compiled_step_is_the_eager_step(tmp_path, extra):
+def test_the_compiled_step_is_the_eager_step(tmp_path, extra, norms):
     """From the same parameters and Adam state, a run of compiled steps (an annealed
     learning rate included, so a tensor, not a recompilation) ends where the eager steps
     end, to float32 rounding (inductor fuses the arithmetic)."""
@@ -59,7 +63,7 @@ def test_the_compiled_step_is_the_eager_step(tmp_path, extra):
     steps = {}
     # a second compiled step with another clipping norm, built in the same process: its
     # graph is its own (step_guards drops the guards that would tell the two apart)
-    for compiled, max_norm in ((False, 0.5), (True, 0.5), (False, 1e-3), (True, 1e-3)):
+    for compiled, max_norm in [(c, m) for m in norms for c in (False, True)]:
         loss = copy.deepcopy(trainer.loss)
         optim = torch.optim.Adam(loss.parameters(), lr=3e-4, eps=1e-5, fused=True)
         steps[compiled, max_norm] = MinibatchStep(loss, optim, n, max_norm, compile=compiled)
@@ -69,7 +73,7 @@ def test_the_compiled_step_is_the_eager_step(tmp_path, extra):
         for key, step in steps.items():
             step.optim.param_groups[0]["lr"] = 3e-4 * (1 - i / 6)
             outs[key] = step(minibatch)
-        for max_norm in (0.5, 1e-3):
+        for max_norm in norms:
             (eager, eager_norm), (graph, graph_norm) = outs[False, max_norm], outs[True, max_norm]
             assert eager.keys() == graph.keys() >= {"loss_objective", "loss_critic",
                                                     "clip_fraction"}  # fmt: skip
@@ -77,7 +81,7 @@ def test_the_compiled_step_is_the_eager_step(tmp_path, extra):
                 assert eager[k].shape == graph[k].shape == (n,)
                 torch.testing.assert_close(graph[k], eager[k], rtol=1e-5, atol=1e-6)
             torch.testing.assert_close(graph_norm, eager_norm, rtol=1e-5, atol=1e-6)
-    for max_norm in (0.5, 1e-3):
+    for max_norm in norms:
         eager, graph = steps[False, max_norm], steps[True, max_norm]
         for a, b in zip(eager.params, graph.params):
             torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)
@@ -85,9 +89,9 @@ def test_the_compiled_step_is_the_eager_step(tmp_path, extra):
             sa, sb = eager.optim.state[a], graph.optim.state[b]
             assert float(sa["step"]) == float(sb["step"]) == 6
             torch.testing.assert_close(sb["exp_avg_sq"], sa["exp_avg_sq"], rtol=1e-4, atol=1e-10)
-    # the two norms trained apart (so the second graph did clip at its own norm)
-    moved = [(a - b).abs().max() for a, b in zip(steps[True, 0.5].params, steps[True, 1e-3].params)]
-    assert max(moved) > 1e-5
+    if len(norms) > 1:  # the two norms trained apart (the second graph clips at its own)
+        first, second = (steps[True, m].params for m in norms)
+        assert max((a - b).abs().max() for a, b in zip(first, second)) > 1e-5
 
 
 def test_the_loss_inputs_come_in_one_order_whatever_the_hash_seed(tmp_path):
@@ -109,7 +113,7 @@ def test_the_loss_inputs_come_in_one_order_whatever_the_hash_seed(tmp_path):
         "print('LOSS_INPUTS', list(trainer.loss_inputs(data).keys(True, True)))\n"
     )
     out = {}
-    for seed in ("1", "2", "3"):
+    for seed in ("1", "2"):  # two seeds under which TorchRL's orders differ
         env = {**os.environ, "PYTHONHASHSEED": seed}
         run = subprocess.run([sys.executable, "-c", script, str(tmp_path / seed)], env=env,
                              capture_output=True, text=True, check=True)  # fmt: skip
