@@ -99,7 +99,7 @@ def test_the_loss_inputs_come_in_one_order_whatever_the_hash_seed(tmp_path):
     every process; the minibatch's entries, which the compiled graph takes in their
     order (and inductor's on-disk cache keys on), do not."""
     script = (
-        "import sys, torch\n"
+        "import sys\n"
         "from hydra import compose, initialize_config_dir\n"
         "from torchrl_trgppo.experiments.cli import register_configs\n"
         "from torchrl_trgppo.experiments.config import CONFIG_DIR\n"

@@ -155,8 +155,7 @@ def exit_after(main) -> None:
 
     Why: tearing down torch, its compiler and TorchRL (freeing every module's objects)
     takes about 2 s after a run here (2.1 s of a 14.5 s run of 8,192 frames) and writes
-    nothing.
-    Everything a run writes is closed by then (metrics, checkpoint, summary, the TorchRL
+    nothing. Everything a run writes is closed by then (metrics, checkpoint, summary, the TorchRL
     logger); the ``atexit`` handlers still run (Hydra's and ``logging``'s, W&B's), then
     stdout and stderr are flushed and the process ends with ``os._exit``. Where threads
     the interpreter would join, or child processes, are still alive (a launcher's

@@ -76,8 +76,7 @@ def step_guards(entries) -> list[bool]:
     Why: Dynamo checks about two thousand guards before every call, most of them on the
     loss's modules and tensordict's and torch's globals; at 64-sample minibatches that is
     about a third of the step (measured here: 401-428 against 297-333 us per HalfCheetah
-    step).
-    What they protect does not change in a :class:`MinibatchStep`'s life: its graph bakes
+    step). What they protect does not change in a :class:`MinibatchStep`'s life: its graph bakes
     in the loss's settings and its own, once, and each step object has a graph of its own
     (:class:`MinibatchStep` compiles a copy of the function's code per object, since
     Dynamo keeps graphs per code object and no kept guard tells two steps apart). So a

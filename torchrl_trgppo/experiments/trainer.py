@@ -258,11 +258,11 @@ class Trainer:
             wanted += [getattr(tk, k) for k in ("log_low", "log_high") if hasattr(tk, k)]
             present = set(data.keys(True, True))
             self._loss_keys = sorted(
-                (
+                {
                     k
-                    for k in dict.fromkeys(wanted)
+                    for k in wanted
                     if k in present and not (isinstance(k, tuple) and k[0] == "next")
-                ),
+                },
                 key=lambda k: (k,) if isinstance(k, str) else tuple(k),
             )
         return data.select(*self._loss_keys)
