@@ -545,7 +545,9 @@ def test_in_keys_select_round_trip(kind):
 
 
 @pytest.mark.compile
-@pytest.mark.parametrize("kind", ["mujoco", "atari"])
+# the categorical head's compilation (about half a minute from a cold cache) with the slow
+# tests, so README's test command stays well under eight minutes on two cores
+@pytest.mark.parametrize("kind", ["mujoco", pytest.param("atari", marks=pytest.mark.slow)])
 def test_compiles_with_fullgraph(kind):
     actor = torchrl_script_actor(kind)
     td = collected(actor)

@@ -94,6 +94,7 @@ def test_the_compiled_step_is_the_eager_step(tmp_path, extra, norms):
         assert max((a - b).abs().max() for a, b in zip(first, second)) > 1e-5
 
 
+@pytest.mark.slow  # two processes, ~15 s
 def test_the_loss_inputs_come_in_one_order_whatever_the_hash_seed(tmp_path):
     """TorchRL's ``in_keys`` is ordered by Python's string hashing, which changes with
     every process; the minibatch's entries, which the compiled graph takes in their

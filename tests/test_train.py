@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from hydra.errors import MissingConfigException
 
 from torchrl_trgppo.experiments.cli import register_configs
 from torchrl_trgppo.experiments.config import CONFIG_DIR
@@ -184,9 +185,15 @@ def test_cli_main_job_command_shape(tmp_path):
     ("body", "status", "message"),
     [
         ("sys.exit(3)", 3, ""),  # (a return, status 0: test_cli_main_job_command_shape)
-        ("sys.exit('no such run')", 1, "no such run"),  # sys.exit's message: status 1
+        # a process each (~6 s of imports): the other two with the slow tests
+        pytest.param("sys.exit('no such run')", 1, "no such run", marks=pytest.mark.slow),
         # a thread the interpreter would join: its own exit, the same status
-        ("threading.Thread(target=time.sleep, args=(0.3,)).start(); sys.exit(4)", 4, ""),
+        pytest.param(
+            "threading.Thread(target=time.sleep, args=(0.3,)).start(); sys.exit(4)",
+            4,
+            "",
+            marks=pytest.mark.slow,
+        ),
     ],
 )
 def test_the_app_exits_with_its_status_after_the_exit_handlers(body, status, message):
@@ -353,6 +360,15 @@ def test_bad_configuration_names_the_setting(tmp_path, overrides, setting):
 def test_bad_configuration_from_the_command_line(tmp_path):
     out = run_cli(tmp_path / "x", "resume=true", timeout=60)
     assert out.returncode == 2 and "resume" in out.stderr and "checkpoint" in out.stderr
+    # an unknown option of a group stops the composition the app makes, naming both (the
+    # app's own process for these: test_unknown_options_from_the_command_line, slow)
+    for group, option in (("env", "pacman"), ("algo", "sac")):
+        with pytest.raises(MissingConfigException, match=f"'{group}/{option}'"):
+            cfg_for(f"{group}={option}")
+
+
+@pytest.mark.slow  # a process each, ~7 s of imports
+def test_unknown_options_from_the_command_line(tmp_path):
     out = run_cli(tmp_path / "y", "env=pacman", timeout=60)
     assert out.returncode != 0 and "env" in out.stderr and "pacman" in out.stderr
     out = run_cli(tmp_path / "z", "algo=sac", timeout=60)
