@@ -174,3 +174,91 @@ def composite_bounds_slsqp(
                 best = val
         out.append(best)
     return out[0], out[1]
+
+
+# --------------------------------------------------------------------------------------
+# Exponential families beyond the Gaussian and the categorical (issue 36): the problem
+# over each family's own parameters (their logs), with the closed-form KLs written here
+# from scipy.special, not from the package's segment.
+# --------------------------------------------------------------------------------------
+
+
+def _special():
+    from scipy import special
+
+    return special
+
+
+def dirichlet_log_density(alpha: np.ndarray, x: np.ndarray) -> float:
+    sp = _special()
+    return float(
+        sp.gammaln(alpha.sum()) - sp.gammaln(alpha).sum() + ((alpha - 1) * np.log(x)).sum()
+    )
+
+
+def dirichlet_kl(alpha: np.ndarray, beta: np.ndarray) -> float:
+    """KL(Dir(alpha) || Dir(beta))."""
+    sp = _special()
+    a0 = alpha.sum()
+    return float(
+        sp.gammaln(a0) - sp.gammaln(alpha).sum() - sp.gammaln(beta.sum()) + sp.gammaln(beta).sum()
+        + ((alpha - beta) * (sp.digamma(alpha) - sp.digamma(a0))).sum()
+    )  # fmt: skip
+
+
+def gamma_log_density(k: float, b: float, x: float) -> float:
+    sp = _special()
+    return float(k * math.log(b) - sp.gammaln(k) + (k - 1) * math.log(x) - b * x)
+
+
+def gamma_kl(k: float, b: float, k2: float, b2: float) -> float:
+    """KL(Gamma(k, rate b) || Gamma(k2, rate b2))."""
+    sp = _special()
+    return float(
+        (k - k2) * sp.digamma(k) - sp.gammaln(k) + sp.gammaln(k2)
+        + k2 * (math.log(b) - math.log(b2)) + k * (b2 - b) / b
+    )  # fmt: skip
+
+
+def bounds_slsqp(log_ratio, kl, x_old: np.ndarray, delta: float, restarts: int = 6, seed: int = 0):
+    """(log l, log u): ``log_ratio(x)`` minimised and maximised by SLSQP over the log
+    parameters ``x`` subject to ``kl(x) <= delta``, best feasible of ``restarts``
+    starts around ``x_old``."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for sign in (-1.0, 1.0):
+        best = None
+        for k in range(restarts):
+            x0 = x_old if k == 0 else x_old + rng.normal(0, 0.1, x_old.shape)
+            res = optimize.minimize(
+                lambda x, sign=sign: -sign * log_ratio(x),
+                x0,
+                method="SLSQP",
+                constraints=[{"type": "ineq", "fun": lambda x: delta - kl(x)}],
+                options={"ftol": 1e-15, "maxiter": 3000},
+            )
+            val = log_ratio(res.x)
+            if kl(res.x) <= delta * (1 + 1e-7) and (best is None or sign * val > sign * best):
+                best = val
+        out.append(best)
+    return out[0], out[1]
+
+
+def dirichlet_bounds_slsqp(alpha: np.ndarray, x: np.ndarray, delta: float, **kw):
+    """Dirichlet (a Beta is ``K = 2`` at ``(x, 1 - x)``), over ``log alpha'``."""
+    base = dirichlet_log_density(alpha, x)
+    return bounds_slsqp(
+        lambda la: dirichlet_log_density(np.exp(la), x) - base,
+        lambda la: dirichlet_kl(alpha, np.exp(la)),
+        np.log(alpha), delta, **kw,
+    )  # fmt: skip
+
+
+def gamma_bounds_slsqp(k: float, b: float, x: float, delta: float, **kw):
+    """Gamma over ``(log k', log b')``."""
+    base = gamma_log_density(k, b, x)
+    return bounds_slsqp(
+        lambda p: gamma_log_density(*np.exp(np.clip(p, -700, 700)), x) - base,
+        lambda p: gamma_kl(k, b, *np.exp(np.clip(p, -700, 700))),
+        np.log([k, b]), delta, **kw,
+    )  # fmt: skip

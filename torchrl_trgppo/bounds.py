@@ -36,6 +36,15 @@ from tensordict.utils import NestedKey
 from torch import distributions as D
 from torchrl.modules.distributions import IndependentNormal, TanhNormal
 
+from torchrl_trgppo.families import (
+    BetaHead,
+    CategoricalHead,
+    DirichletHead,
+    GammaHead,
+    GaussianHead,
+    segment_log_bounds,
+    segment_needed_kl,
+)
 from torchrl_trgppo.kl2clip import (
     DELTA_SIDES,
     GAUSSIAN_METHODS,
@@ -76,10 +85,15 @@ __all__ = [
     "gaussian_parts",
     "gaussian_sample_log_bounds",
     "is_discrete",
+    "is_multi_binary",
+    "is_segment_family",
+    "needs_advantage",
     "old_distribution",
     "policy_kl",
     "prob_module",
     "resolve_delta",
+    "segment_head",
+    "segment_trgppo_log_bounds",
     "squash_limits",
     "stored_gaussian",
     "stored_gaussian_params",
@@ -88,12 +102,87 @@ __all__ = [
     "whiten_action",
 ]
 
-_DISCRETE = (D.Categorical, D.OneHotCategorical)
+_DISCRETE = (D.Categorical, D.OneHotCategorical, D.Bernoulli)
+# the families solved along the segment by torchrl_trgppo.families (Newton maps)
+_SEGMENT_FAMILIES = (D.Beta, D.Dirichlet, D.Gamma)
+_FAMILIES_DOC = "docs/math.rst, 'Adding a family'"
 
 
 def is_discrete(dist: D.Distribution) -> bool:
-    """Whether TRGPPO treats ``dist`` as a categorical policy (bounds from log-prob only)."""
+    """Whether TRGPPO treats ``dist`` as a categorical policy (bounds from log-prob only):
+    ``Categorical``, ``OneHotCategorical`` (and their masked and ordinal subclasses) and a
+    ``Bernoulli`` (two actions per coordinate, each coordinate its own ratio)."""
     return isinstance(dist, _DISCRETE)
+
+
+def _unwrap(dist: D.Distribution) -> D.Distribution:
+    while isinstance(dist, D.Independent):
+        dist = dist.base_dist
+    return dist
+
+
+def is_multi_binary(dist: D.Distribution) -> bool:
+    """Whether ``dist`` is an ``Independent(Bernoulli)``: multi-binary actions, one joint
+    ratio, each coordinate a categorical head of the joint range."""
+    return isinstance(dist, D.Independent) and isinstance(_unwrap(dist), D.Bernoulli)
+
+
+def is_segment_family(dist: D.Distribution) -> bool:
+    """Whether ``dist`` (or the base of an ``Independent``) is a ``Beta``, ``Dirichlet`` or
+    ``Gamma``, whose range :mod:`torchrl_trgppo.families` solves along the segment."""
+    return isinstance(_unwrap(dist), _SEGMENT_FAMILIES)
+
+
+def _no_family(name: str, dist: D.Distribution) -> NotImplementedError:
+    return NotImplementedError(
+        f"TRGPPO has no clipping range for {name} of class {type(dist).__name__}: it "
+        f"solves Normal, IndependentNormal, TanhNormal, Categorical, OneHotCategorical "
+        f"(masked, ordinal), Bernoulli, Independent(Bernoulli), Beta, Dirichlet and Gamma "
+        f"policies and composites of them ({_FAMILIES_DOC}, says how to add an "
+        f"exponential family). Use ClipPPOLoss for this policy, or one of those classes."
+    )
+
+
+def segment_head(dist: D.Distribution, action: torch.Tensor, batch_shape: torch.Size):
+    """The :mod:`torchrl_trgppo.families` head of a ``Beta``, ``Dirichlet`` or ``Gamma``
+    (or an ``Independent`` of one) at the taken ``action``, in float64, its coordinates
+    flattened beyond ``batch_shape`` (each a further independent coordinate of the joint
+    policy, as a composite's extra dimensions are)."""
+    base = _unwrap(dist)
+    dtype = action.dtype if action.is_floating_point() else torch.float64
+
+    def flat(x, event: int = 0):
+        x = x.to(torch.float64)
+        return x.reshape(*batch_shape, -1, *x.shape[x.ndim - event :])
+
+    if isinstance(base, D.Beta):
+        c1, c0, x = torch.broadcast_tensors(base.concentration1, base.concentration0, action)
+        return BetaHead(flat(c1), flat(c0), flat(x), dtype)
+    if isinstance(base, D.Gamma):
+        k, b, x = torch.broadcast_tensors(base.concentration, base.rate, action)
+        return GammaHead(flat(k), flat(b), flat(x), dtype)
+    alpha, x = torch.broadcast_tensors(base.concentration, action)
+    log_x = torch.log(flat(x, 1).clamp_min(torch.finfo(dtype).tiny))
+    return DirichletHead(flat(alpha, 1), log_x)
+
+
+def _check_support(name: str, dist: D.Distribution, action: torch.Tensor) -> None:
+    # one host read: the families' heads clamp the action into the support's interior,
+    # which must not hide an action from elsewhere
+    if action.device.type == "meta":
+        return
+    base = _unwrap(dist)
+    params = [getattr(base, k) for k in ("concentration", "concentration0", "concentration1",
+                                         "rate") if hasattr(base, k)]  # fmt: skip
+    ok = bool(base.support.check(action).all()) and all(
+        bool((torch.isfinite(p) & (p > 0)).all()) for p in params
+    )
+    if not ok:
+        raise ValueError(
+            f"the stored action or parameters of {name} ({type(base).__name__}) are not "
+            f"valid: an action outside the support {base.support}, or a concentration or "
+            f"rate that is not positive and finite."
+        )
 
 
 def gaussian_parts(dist: D.Distribution):
@@ -107,11 +196,7 @@ def gaussian_parts(dist: D.Distribution):
         base = base.base_dist
     if isinstance(base, D.Normal):
         return base.loc, base.scale, squash
-    raise NotImplementedError(
-        f"TRGPPO bounds are implemented for Normal, IndependentNormal, TanhNormal and "
-        f"categorical policies; got {type(dist).__name__}. Implement the bounds for it or "
-        f"use one of those distribution classes."
-    )
+    raise _no_family("the policy", dist)
 
 
 def whiten_action(dist: D.Distribution, action: torch.Tensor) -> torch.Tensor:
@@ -546,8 +631,16 @@ def trgppo_log_bounds(
         ``(log_low, log_high)`` of shape ``B``.
     """
     clip_epsilon = host_epsilon(clip_epsilon)
-    if validate and isinstance(delta, str) and is_discrete(dist):
+    if validate and isinstance(delta, str) and needs_advantage(dist):
         check_advantage(advantage)
+    if is_segment_family(dist) or is_multi_binary(dist):
+        if validate:
+            _check_support("the policy", dist, action)
+        return segment_trgppo_log_bounds(
+            [(dist, action)], log_prob.shape, log_prob.dtype, delta, clip_epsilon,
+            advantage, validate, truncate=truncate, anneal_factor=anneal_factor,
+            seed_dims=seed_dims,
+        )  # fmt: skip
     if not is_discrete(dist):
         loc, scale, squash = gaussian_parts(dist)
         limits = None if squash is None else squash_limits(squash.low, squash.high, loc.device)
@@ -559,6 +652,114 @@ def trgppo_log_bounds(
         delta, dist, clip_epsilon, method, log_prob, advantage, delta_side, seed_dims
     )
     log_low, log_high = discrete_log_bounds(log_prob, delta, validate=validate)
+    return _finish(log_low, log_high, clip_epsilon, truncate, anneal_factor)
+
+
+def needs_advantage(dist: D.Distribution) -> bool:
+    """Whether ``delta="auto"`` reads the advantage for ``dist``: the per-batch rules of
+    categorical, multi-binary and segment-family policies (the Gaussian rule does not)."""
+    return is_discrete(dist) or is_multi_binary(dist) or is_segment_family(dist)
+
+
+def segment_trgppo_log_bounds(
+    parts,
+    batch_shape: torch.Size,
+    dtype: torch.dtype,
+    delta,
+    clip_epsilon,
+    advantage: torch.Tensor | None = None,
+    validate: bool = True,
+    *,
+    z: torch.Tensor | None = None,
+    log_prob: torch.Tensor | None = None,
+    truncate: bool = True,
+    anneal_factor: float = 1.0,
+    seed_dims: int = 0,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`trgppo_log_bounds` of a joint policy with ``Beta``, ``Dirichlet``, ``Gamma`` or
+    multi-binary parts: one ``t`` along the segment for every head
+    (:func:`~torchrl_trgppo.families.segment_log_bounds`).
+
+    Args:
+        parts: ``(distribution, action)`` pairs of the segment families' and the
+            multi-binary heads.
+        batch_shape: one bound per element of it; dtype: the bounds'.
+        z: the whitened coordinates of the Gaussian heads, ``[*batch_shape, D]``.
+        log_prob: the old log-probabilities of the categorical heads' taken actions,
+            ``[*batch_shape, M]``.
+
+    ``delta="auto"`` is the per-batch rule read sample by sample
+    (:func:`~torchrl_trgppo.families.segment_needed_kl`), per run with ``seed_dims``,
+    Gaussian coordinates at their mode as the composite rule takes them: no sample's
+    range is narrower than PPO's on its advantage's side. Multi-binary heads alone (and
+    with Gaussian and categorical ones) keep the exact composite solver
+    (:func:`~torchrl_trgppo.kl2clip.composite_log_bounds`).
+    """
+    log_probs = [] if log_prob is None or not log_prob.shape[-1] else [log_prob]
+    heads = []
+    for dist, action in parts:
+        if is_multi_binary(dist):
+            lp = _unwrap(dist).log_prob(action)
+            log_probs.append(lp.reshape(*batch_shape, -1).to(torch.float64))
+        else:
+            heads.append(segment_head(dist, action, batch_shape))
+    d = 0 if z is None else z.shape[-1]
+    log_prob = torch.cat(log_probs, -1) if log_probs else None
+    if not heads:  # multi-binary (with Gaussian and categorical heads): the exact solver
+        empty = log_prob.new_zeros((*batch_shape, 0))
+        z = empty if z is None else z
+        return _composite_exact(
+            z, log_prob, dtype, delta, clip_epsilon, advantage, validate, truncate,
+            anneal_factor, seed_dims,
+        )  # fmt: skip
+    closed = ([GaussianHead(z)] if d else []) + (
+        [CategoricalHead(log_prob)] if log_prob is not None else [])  # fmt: skip
+    if isinstance(delta, str):
+        if advantage is None:
+            raise KeyError(
+                "delta='auto' for a Beta, Dirichlet, Gamma or multi-binary policy uses the "
+                "per-batch rule, which needs the advantage: run the value estimator (GAE) "
+                "first, or set a numeric delta."
+            )
+        if validate:
+            check_advantage(advantage)
+        if advantage.numel() != batch_shape.numel():
+            # per-coordinate ratios (a Beta's log-prob not summed): the advantage
+            # broadcasts against them as ClipPPOLoss broadcasts it
+            advantage = advantage.expand(batch_shape)
+        mode = [GaussianHead(torch.zeros_like(z))] if d else []
+        rule_heads = mode + closed[1 if d else 0 :] + heads
+        log_down, log_up = log_epsilon_sides(clip_epsilon, torch.float64)
+        kl = segment_needed_kl(rule_heads, advantage, log_down, log_up)
+        if seed_dims:
+            runs = batch_shape[:seed_dims]
+            delta = kl.reshape(*runs, -1).amax(-1)
+            delta = delta.reshape(*runs, *([1] * (len(batch_shape) - seed_dims)))
+        else:
+            delta = kl.amax() if kl.numel() else kl.new_zeros(())
+    log_low, log_high = segment_log_bounds(closed + heads, delta, validate=validate)
+    return _finish(log_low.to(dtype), log_high.to(dtype), clip_epsilon, truncate, anneal_factor)
+
+
+def _composite_exact(
+    z, log_prob, dtype, delta, clip_epsilon, advantage, validate, truncate, anneal_factor,
+    seed_dims, advantage_checked: bool = False,
+):  # fmt: skip
+    # Gaussian coordinates and categorical heads (M >= 1): composite_log_bounds, and
+    # the composite epsilon rule for delta="auto"
+    if isinstance(delta, str):
+        if advantage is None:
+            raise KeyError(
+                "delta='auto' for a composite or multi-binary policy with categorical "
+                "heads uses the per-batch rule, which needs the advantage: run the value "
+                "estimator (GAE) first, or set a numeric delta."
+            )
+        if validate and not advantage_checked:
+            check_advantage(advantage)
+        rule = functools.partial(composite_delta_from_epsilon, gaussian_dims=z.shape[-1])
+        delta = _per_run(rule, log_prob, advantage, clip_epsilon, seed_dims, heads=True)
+    log_low, log_high = composite_log_bounds(z, log_prob, delta, validate=validate)
+    log_low, log_high = log_low.to(dtype), log_high.to(dtype)
     return _finish(log_low, log_high, clip_epsilon, truncate, anneal_factor)
 
 
@@ -711,6 +912,7 @@ def composite_heads(
     tensordict: TensorDictBase,
     batch_shape: torch.Size,
     validate: bool = False,
+    others: list | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The parts of a composite policy's samples that its TRGPPO bounds read.
 
@@ -720,7 +922,10 @@ def composite_heads(
     log-probability of its taken action, each flattened beyond ``batch_shape`` (the
     extra dimensions, e.g. agents, are further independent coordinates of the joint
     policy). With ``validate``, a scale that is not positive or a TanhNormal action
-    outside its support gives NaN coordinates (see :func:`whiten`).
+    outside its support gives NaN coordinates (see :func:`whiten`). The ``Beta``,
+    ``Dirichlet``, ``Gamma`` and ``Independent(Bernoulli)`` heads are appended to
+    ``others`` as ``(head, action)`` pairs where it is a list (the segment solver's
+    parts, :func:`segment_trgppo_log_bounds`); without it they are refused.
 
     Returns:
         ``(z, log_prob)``: ``[*batch_shape, D]`` and ``[*batch_shape, M]``, the Gaussian
@@ -742,20 +947,20 @@ def composite_heads(
         if is_discrete(head):
             log_probs.append(head.log_prob(action).reshape(*batch_shape, -1))
             continue
+        if others is not None and (is_segment_family(head) or is_multi_binary(head)):
+            if validate:
+                _check_support(f"the composite policy's head {name!r}", head, action)
+            others.append((head, action))
+            continue
         try:
             loc, scale, squash = gaussian_parts(head)
         except NotImplementedError:
-            raise NotImplementedError(
-                f"TRGPPO bounds are implemented for composite policies whose heads are "
-                f"Normal, IndependentNormal, TanhNormal, Categorical, OneHotCategorical "
-                f"or MaskedCategorical; head {name!r} is a {type(head).__name__}. Use "
-                f"ClipPPOLoss for this policy, or give that head one of those classes."
-            ) from None
+            raise _no_family(f"the composite policy's head {name!r}", head) from None
         limits = None if squash is None else squash_limits(squash.low, squash.high, loc.device)
         # float64, as the single-head path whitens: the bounds are solved in it
         z = whiten(action, loc, scale, squash is not None, limits, validate)
         zs.append(z.reshape(*batch_shape, -1))
-    like = (zs or log_probs)[0]
+    like = (zs or log_probs or [tensordict.get(name)])[0]
     empty = like.new_zeros((*batch_shape, 0), dtype=torch.float64)
     z = torch.cat(zs, -1) if zs else empty
     log_prob = torch.cat(log_probs, -1).to(torch.float64) if log_probs else empty
@@ -767,8 +972,11 @@ def _heads_dtype(dist: CompositeDistribution) -> torch.dtype:
     # log-prob's
     dtypes = []
     for head in dist.dists.values():
-        if is_discrete(head):
-            dtypes.append(head.logits.dtype)
+        base = _unwrap(head)
+        if is_discrete(base):
+            dtypes.append(base.logits.dtype)
+        elif is_segment_family(base):
+            dtypes.append(base.mean.dtype)
         else:
             dtypes.append(gaussian_parts(head)[0].dtype)
     return functools.reduce(torch.promote_types, dtypes)
@@ -804,9 +1012,21 @@ def composite_trgppo_log_bounds(
         ``(log_low, log_high)`` of :func:`composite_batch_shape`.
     """
     batch_shape = composite_batch_shape(dist, advantage)
-    z, log_prob = composite_heads(dist, tensordict, batch_shape, validate)
+    others = []
+    z, log_prob = composite_heads(dist, tensordict, batch_shape, validate, others)
     dtype = _heads_dtype(dist)
     d, m = z.shape[-1], log_prob.shape[-1]
+    if others:
+        if method != "exact":
+            raise ValueError(
+                f"method={method!r} has no joint bounds for a composite policy with Beta, "
+                f"Dirichlet, Gamma or multi-binary heads; use method='exact'."
+            )
+        return segment_trgppo_log_bounds(
+            others, batch_shape, dtype, delta, clip_epsilon, advantage, validate,
+            z=z, log_prob=log_prob, truncate=truncate, anneal_factor=anneal_factor,
+            seed_dims=seed_dims,
+        )  # fmt: skip
     if m == 0:  # one diagonal Gaussian of every head's coordinates
         shape_of = z.new_zeros(batch_shape, dtype=dtype)  # the bounds' shape and dtype
         return _gaussian_bounds(
@@ -835,12 +1055,10 @@ def composite_trgppo_log_bounds(
             f"method={method!r} has no joint bounds for a composite policy with "
             f"categorical heads; use method='exact'."
         )
-    if auto:
-        rule = functools.partial(composite_delta_from_epsilon, gaussian_dims=d)
-        delta = _per_run(rule, log_prob, advantage, clip_epsilon, seed_dims, heads=True)
-    log_low, log_high = composite_log_bounds(z, log_prob, delta, validate=validate)
-    log_low, log_high = log_low.to(dtype), log_high.to(dtype)
-    return _finish(log_low, log_high, clip_epsilon, truncate, anneal_factor)
+    return _composite_exact(
+        z, log_prob, dtype, delta, clip_epsilon, advantage, validate, truncate, anneal_factor,
+        seed_dims, advantage_checked=True,
+    )  # fmt: skip
 
 
 def _per_run(rule, log_prob, advantage, clip_epsilon, seed_dims, heads=False):
@@ -980,7 +1198,7 @@ class BoundsSource:
             return Bounds(log_low, log_high, eps, s.seed_dims, self, tensordict, old_params=params)
         if dist is None:
             dist = old_distribution(self.prob_module, tensordict)
-        if s.auto and is_discrete(dist) and callable(advantage):
+        if s.auto and needs_advantage(dist) and callable(advantage):
             advantage = advantage()
         log_low, log_high = trgppo_log_bounds(
             dist, action, log_prob, s.delta, eps, s.method, advantage, s.validate,
@@ -1150,7 +1368,7 @@ def policy_kl(
             kl = policy_kl(head, new.dists[name])
             total = total + kl.reshape(*batch_shape, -1).sum(-1)
         return total
-    if is_discrete(old):
+    if is_discrete(old) or is_segment_family(old) or is_multi_binary(old):
         return D.kl_divergence(old, new)
     loc0, scale0, _ = gaussian_parts(old)
     return diag_gaussian_kl(loc0, scale0, new)

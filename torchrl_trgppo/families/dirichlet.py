@@ -1,0 +1,117 @@
+"""Dirichlet (and Beta) policies along the segment: the mean-to-natural map by Newton.
+
+A Dirichlet of concentrations ``alpha`` (``K`` of them) has ``T(x) = log x``, natural
+parameters ``alpha - 1`` and mean parameters ``mu = psi(alpha) - psi(alpha_0)``
+(``alpha_0 = sum alpha``); its mean-parameter domain is ``sum exp(mu) < 1`` (Jensen's
+inequality, with the simplex's image ``log x`` as its edge). A Beta of
+``(concentration1, concentration0)`` is the Dirichlet of ``K = 2`` at ``(x, 1 - x)``.
+
+The map from ``mu`` back to ``alpha`` has no closed form: it is the root of
+``psi(alpha) - psi(alpha_0) = mu``, solved by Newton steps on ``log alpha`` whose
+Jacobian, ``diag(psi'(alpha)) - psi'(alpha_0) 1 1^T`` (the Fisher information), is
+inverted by the Sherman-Morrison formula (Minka, *Estimating a Dirichlet distribution*,
+2000, for the structure); each relative step is capped at ``e^2`` so that a far start
+cannot leave the positive orthant. torch has no inverse digamma or Dirichlet moment
+matching, hence this file.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from torchrl_trgppo.families.segment import SegmentPoint
+
+__all__ = ["BetaHead", "DirichletHead", "dirichlet_mean_to_natural"]
+
+# Newton steps per call from the previous call's solution (the solver's iterates move
+# little near the root), and from the old policy's concentrations in the first call
+_WARM_STEPS = 6
+_COLD_STEPS = 30
+_MAX_LOG_STEP = 2.0
+
+
+def _fisher_solve(alpha: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """``I(alpha)^{-1} w`` over the last dimension, ``I = diag(q) - c 1 1^T``,
+    ``q = psi'(alpha)``, ``c = psi'(alpha_0)``: ``w / q + c (sum w / q) / (1 - c sum 1 /
+    q) / q``."""
+    q = torch.polygamma(1, alpha)
+    c = torch.polygamma(1, alpha.sum(-1, keepdim=True))
+    wq = w / q
+    denom = 1.0 - c * (1.0 / q).sum(-1, keepdim=True)
+    return wq + c * wq.sum(-1, keepdim=True) / denom / q
+
+
+def dirichlet_mean_to_natural(mu: torch.Tensor, alpha: torch.Tensor, steps: int) -> torch.Tensor:
+    """The concentrations whose ``psi(alpha) - psi(alpha_0)`` is ``mu`` (``[..., K]``), by
+    ``steps`` capped Newton steps on ``log alpha`` from ``alpha``."""
+    log_alpha = torch.log(alpha)
+    for _ in range(steps):
+        alpha = torch.exp(log_alpha)
+        g = torch.digamma(alpha) - torch.digamma(alpha.sum(-1, keepdim=True)) - mu
+        step = (_fisher_solve(alpha, g) / alpha).clamp(-_MAX_LOG_STEP, _MAX_LOG_STEP)
+        log_alpha = log_alpha - torch.where(torch.isfinite(step), step, 0.0)
+    return torch.exp(log_alpha)
+
+
+def _log_partition(alpha: torch.Tensor) -> torch.Tensor:
+    return torch.lgamma(alpha).sum(-1) - torch.lgamma(alpha.sum(-1))
+
+
+class DirichletHead:
+    """Dirichlet coordinates as one segment head.
+
+    Args:
+        concentration: the old policy's ``alpha``, ``[*B, n, K]`` (``n`` independent
+            Dirichlets per sample), float64.
+        log_action: ``log x`` of the taken actions, same shape (each ``x`` clamped away
+            from 0 by the caller: an action on the simplex's edge has no density).
+    """
+
+    def __init__(self, concentration: torch.Tensor, log_action: torch.Tensor):
+        self.alpha_old = concentration
+        self.mu_old = torch.digamma(concentration) - torch.digamma(
+            concentration.sum(-1, keepdim=True)
+        )
+        self.v = log_action - self.mu_old
+        self.log_partition_old = _log_partition(concentration)
+        self.alpha = None  # the last solution, the next start
+
+    def curvature(self) -> torch.Tensor:
+        return (self.v * _fisher_solve(self.alpha_old, self.v)).sum((-1, -2))
+
+    def along(self, t: torch.Tensor, one_minus_t: torch.Tensor) -> SegmentPoint:
+        t, omt = t[..., None, None], one_minus_t[..., None, None]
+        v = self.v
+        # mu(t), from whichever end is nearer (its digits next to t = 1)
+        mu = torch.where(t <= 0.5, self.mu_old + t * v, (self.mu_old + v) - omt * v)
+        inside = (torch.logsumexp(mu, -1) < 0).all(-1)
+        mu = torch.where(inside[..., None, None], mu, self.mu_old)
+        if self.alpha is None or self.alpha.shape != mu.shape:
+            start, steps = self.alpha_old.expand(mu.shape), _COLD_STEPS
+        else:
+            start, steps = self.alpha, _WARM_STEPS
+        alpha = dirichlet_mean_to_natural(mu, start, steps)
+        self.alpha = alpha
+        d_theta = alpha - self.alpha_old
+        kl = _log_partition(alpha) - self.log_partition_old - (d_theta * self.mu_old).sum(-1)
+        lin = (d_theta * v).sum(-1)
+        info = (v * _fisher_solve(alpha, v)).sum(-1)
+        # log r = (theta - theta_old) . v - KL
+        return SegmentPoint(kl.sum(-1), (lin - kl).sum(-1), info.sum(-1), inside)
+
+
+class BetaHead(DirichletHead):
+    """Beta coordinates as one segment head: the Dirichlet of ``(x, 1 - x)``.
+
+    Args:
+        concentration1, concentration0: the old ``Beta``'s, ``[*B, n]`` (float64).
+        action: the taken ``x``, same shape, clamped into ``(tiny, 1 - eps)`` of
+            ``action_dtype`` (a float32 sample may round to 0 or 1, where the density
+            has no finite log).
+    """
+
+    def __init__(self, concentration1, concentration0, action, action_dtype=torch.float64):
+        finfo = torch.finfo(action_dtype)
+        x = action.clamp(finfo.tiny, 1.0 - finfo.eps)
+        log_x = torch.stack([torch.log(x), torch.log1p(-x)], -1)
+        super().__init__(torch.stack([concentration1, concentration0], -1), log_x)
