@@ -461,28 +461,29 @@ def test_multi_agent_heads_get_one_range_per_agent():
 
 
 def test_unsupported_heads_are_named():
-    """A head TRGPPO has no bound for (a Gamma) stops with its name and class."""
+    """A head TRGPPO has no bound for (a Kumaraswamy, no exponential family) stops with
+    its name and class; a Gamma head has one (tests/test_families.py)."""
     from tensordict.nn import ProbabilisticTensorDictModule
 
     actor = ProbabilisticTensorDictModule(
         in_keys=["params"],
         out_keys=["g", "c"],
         distribution_class=CompositeDistribution,
-        distribution_kwargs={"distribution_map": {"g": D.Gamma, "c": D.Categorical}},
+        distribution_kwargs={"distribution_map": {"g": D.Kumaraswamy, "c": D.Categorical}},
     )
     td = TensorDict(
         {
             "params": {
-                "g": {"concentration": torch.ones(4), "rate": torch.ones(4)},
+                "g": {"concentration1": torch.ones(4), "concentration0": torch.ones(4)},
                 "c": {"logits": torch.zeros(4, 3)},
             },
-            "g": torch.ones(4),
+            "g": torch.full((4,), 0.5),
             "c": torch.zeros(4, dtype=torch.long),
             "advantage": torch.randn(4, 1),
         },
         [4],
     )
-    with pytest.raises(NotImplementedError, match=r"head 'g' is a Gamma"):
+    with pytest.raises(NotImplementedError, match=r"head 'g' of class Kumaraswamy"):
         KLToClip(actor, delta=0.05)(td)
     td["params", "g"] = TensorDict(loc=torch.zeros(4), scale=torch.ones(4), batch_size=[4])
     actor.distribution_kwargs["distribution_map"]["g"] = D.Normal

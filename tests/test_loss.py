@@ -395,13 +395,14 @@ def test_unsupported_distribution_is_named():
     actor = ProbabilisticActor(
         net,
         ["concentration1", "concentration0"],
-        distribution_class=torch.distributions.Beta,
+        distribution_class=torch.distributions.Kumaraswamy,
         return_log_prob=True,
     )
     td = TensorDict({"observation": torch.randn(B, OBS)}, [B])
     with torch.no_grad():
         actor(td)
-    with pytest.raises(NotImplementedError, match="Beta"):
+    # not an exponential family: refused by name, with the docs section on adding one
+    with pytest.raises(NotImplementedError, match=r"Kumaraswamy.*Adding a family"):
         KLToClip(actor, delta=0.05)(td)
 
 

@@ -214,11 +214,12 @@ class TRGClipPPOLoss(BoundsAttributes, ClipPPOLoss):
 
     def _check_estimator_inputs(self, tensordict) -> None:
         # without an advantage ClipPPOLoss runs its value estimator, which reads the next
-        # step's reward, done and terminated; name what is missing rather than fail on None
+        # step's reward and done (terminated defaults to done there); name what is missing
+        # rather than fail on None
         est = self.value_estimator.tensor_keys
         present = tensordict.keys(True)
         missing = []
-        for name in ("reward", "done", "terminated"):
+        for name in ("reward", "done"):
             key = getattr(est, name)
             key = ("next", *key) if isinstance(key, tuple) else ("next", key)
             if key not in present:

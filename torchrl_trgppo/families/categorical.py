@@ -29,6 +29,10 @@ class CategoricalHead:
     def curvature(self) -> torch.Tensor:
         return self.a.sum(-1)
 
+    def lower_end(self) -> torch.Tensor:
+        # q = 0 at t = -1 / a of the head with the largest a (the rarest action)
+        return -1.0 / self.a.amax(-1)
+
     def along(self, t: torch.Tensor, one_minus_t: torch.Tensor) -> SegmentPoint:
         t, omt = t.unsqueeze(-1), one_minus_t.unsqueeze(-1)
         opx = 1.0 + t * self.a

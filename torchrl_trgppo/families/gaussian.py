@@ -28,6 +28,10 @@ class GaussianHead:
         # v = (z, z^2 - 1), Fisher information diag(1, 2) in the mean parameters' dual
         return (self.z2 + 0.5 * (self.z2 - 1.0) ** 2).sum(-1)
 
+    def lower_end(self) -> torch.Tensor:
+        # s^2 = 0 at t = -1 / max z^2 (no end without coordinates away from the mode)
+        return -1.0 / self.z2.amax(-1)
+
     def along(self, t: torch.Tensor, one_minus_t: torch.Tensor) -> SegmentPoint:
         t, omt = t.unsqueeze(-1), one_minus_t.unsqueeze(-1)
         z, z2 = self.z, self.z2

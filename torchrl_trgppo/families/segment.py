@@ -105,17 +105,36 @@ def segment_point(heads, t: torch.Tensor, one_minus_t: torch.Tensor) -> SegmentP
     return SegmentPoint(*total, inside)
 
 
-def _t_of_eta(eta: torch.Tensor, upper: torch.Tensor):
-    # above: t = sigmoid(eta) in (0, 1); below: t = -exp(eta), the whole negative axis
-    # (a head's edge shows as `inside` False, which the bracket treats as beyond the
-    # root: KL grows without bound towards the edge)
-    t_up, omt_up = torch.sigmoid(eta), torch.sigmoid(-eta)
-    t_low = -torch.exp(eta)
-    t = torch.where(upper, t_up, t_low)
-    return t, torch.where(upper, omt_up, 1.0 - t_low), torch.where(upper, t_up * omt_up, t_low)
+def lower_end(heads) -> torch.Tensor | None:
+    """The segment's lower end nearest 0 among the heads that know theirs in closed form
+    (``lower_end()``: the Gaussian's ``-1 / max z^2``, a categorical head's ``-1 / a``),
+    or None."""
+    ends = [head.lower_end() for head in heads if hasattr(head, "lower_end")]
+    if not ends:
+        return None
+    out = ends[0]
+    for end in ends[1:]:
+        out = torch.maximum(out, end)
+    return out
 
 
-def _solve(heads, f_of, eta, upper, steps: int):
+def _t_of_eta(eta: torch.Tensor, upper: torch.Tensor, end: torch.Tensor | None):
+    # above: t = sigmoid(eta) in (0, 1); below: t = end sigmoid(eta) where a head knows
+    # its end (the pole then lies at eta -> inf, where Newton on log KL is well behaved),
+    # else t = -exp(eta), the whole negative axis (an edge then shows as `inside` False,
+    # which the bracket treats as beyond the root: KL grows without bound towards it)
+    y, ym = torch.sigmoid(eta), torch.sigmoid(-eta)
+    t_low, dt_low = -torch.exp(eta), -torch.exp(eta)
+    if end is not None:
+        finite = torch.isfinite(end)
+        end = torch.where(finite, end, -1.0)
+        t_low = torch.where(finite, end * y, t_low)
+        dt_low = torch.where(finite, end * y * ym, dt_low)
+    t = torch.where(upper, y, t_low)
+    return t, torch.where(upper, ym, 1.0 - t_low), torch.where(upper, y * ym, dt_low)
+
+
+def _solve(heads, f_of, eta, upper, steps: int, end):
     """Roots of the increasing ``f_of(point, t, 1 - t) -> (f, df/dt)`` in ``eta`` by safeguarded
     Newton steps: a bracket of the largest ``eta`` seen with ``f < 0`` and the smallest
     with ``f > 0`` (outside the domain or not finite counts as ``f > 0``); a step that
@@ -123,7 +142,7 @@ def _solve(heads, f_of, eta, upper, steps: int):
     low = torch.full_like(eta, -_MAX_ETA)
     high = torch.full_like(eta, _MAX_ETA)
     for _ in range(steps):
-        t, omt, dt = _t_of_eta(eta, upper)
+        t, omt, dt = _t_of_eta(eta, upper, end)
         point = segment_point(heads, t, omt)
         f, slope = f_of(point, t, omt)
         ok = point.inside & torch.isfinite(f)
@@ -134,7 +153,12 @@ def _solve(heads, f_of, eta, upper, steps: int):
         bad = ~torch.isfinite(new) | (new <= low) | (new >= high)
         new = torch.where(bad, (low + high) * 0.5, new)
         eta = torch.where(f == 0, eta, new)
-    return eta
+    # the last iterate where it is inside, else the bracket's inner end (KL < delta)
+    t, omt, _ = _t_of_eta(eta, upper, end)
+    point = segment_point(heads, t, omt)
+    f, _ = f_of(point, t, omt)
+    ok = point.inside & torch.isfinite(f)
+    return torch.where(ok, eta, low)
 
 
 def _check_delta(delta, like: torch.Tensor, validate: bool) -> torch.Tensor:
@@ -204,8 +228,9 @@ def segment_log_bounds(
         kl = point.kl.clamp_min(1e-300)
         return torch.log(kl) - log_delta, t * point.info / kl
 
-    eta = _solve(heads, f_of, eta, upper, steps)
-    t, omt, _ = _t_of_eta(eta, upper)
+    end = lower_end(heads)
+    eta = _solve(heads, f_of, eta, upper, steps, end)
+    t, omt, _ = _t_of_eta(eta, upper, end)
     log_ratio = segment_point(heads, t, omt).log_ratio
     # delta = 0 (an annealed eps = 0): the empty range
     log_ratio = torch.where(target > 0, log_ratio, torch.zeros_like(log_ratio))
@@ -281,8 +306,9 @@ def _needed_kl(heads, advantage, log_low, log_high, steps):
 
     # the first-order estimate log r ~ curvature t
     eta = _start(target / curvature.clamp_min(1e-300), upper).expand(2, *batch).clone()
-    eta = _solve(heads, f_of, eta, upper, 2 * steps)
-    t, omt, _ = _t_of_eta(eta, upper)
+    end = lower_end(heads)
+    eta = _solve(heads, f_of, eta, upper, 2 * steps, end)
+    t, omt, _ = _t_of_eta(eta, upper, end)
     point = segment_point(heads, t, omt)
     kl = torch.where(up, point.kl[1], point.kl[0])
     reached = torch.where(up, point.log_ratio[1], -point.log_ratio[0])

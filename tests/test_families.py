@@ -1,0 +1,428 @@
+"""TRGPPO's range along the segment (issue 36): Beta, Dirichlet, Gamma and multi-binary
+policies, and composites mixing them with Gaussian and categorical heads, against SLSQP
+over each family's own parameters (tests/reference.py), and through the loss."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import CompositeDistribution, TensorDictModule
+from torch import distributions as D
+from torchrl.modules import ProbabilisticActor, ValueOperator
+
+from tests import reference as ref
+from torchrl_trgppo import KLToClip, TRGClipPPOLoss
+from torchrl_trgppo.bounds import trgppo_log_bounds
+from torchrl_trgppo.families import (
+    BetaHead,
+    CategoricalHead,
+    DirichletHead,
+    GammaHead,
+    GaussianHead,
+    segment_delta_from_epsilon,
+    segment_log_bounds,
+    segment_needed_kl,
+)
+from torchrl_trgppo.kl2clip import composite_log_bounds
+
+F64 = torch.float64
+
+
+def t64(*values):
+    return torch.tensor(values, dtype=F64)
+
+
+def close(ours: float, theirs: float, rtol: float = 1e-8) -> bool:
+    return abs(ours - theirs) <= rtol * max(1.0, abs(theirs))
+
+
+def assert_bounds(ours, theirs, rtol=1e-8):
+    (lo, hi), (rlo, rhi) = ours, theirs
+    lo, hi = float(lo.reshape(-1)[0]), float(hi.reshape(-1)[0])
+    # SLSQP is the weaker optimiser: where it stops short, ours must be the wider range
+    assert close(lo, rlo, rtol) or lo < rlo, (lo, rlo)
+    assert close(hi, rhi, rtol) or hi > rhi, (hi, rhi)
+    assert close(lo, rlo, 1e-6) and close(hi, rhi, 1e-6), ((lo, hi), (rlo, rhi))
+
+
+BETA_CASES = [
+    (2.0, 3.0, 0.7, 0.05),
+    (0.5, 0.5, 0.01, 0.05),  # concentrations below 1, an action near the edge
+    (50.0, 20.0, 0.5, 0.02),  # concentrated, the action in the tail
+    (1.0, 1.0, 0.5, 0.3),  # the segment below has no edge (alpha, beta -> 0)
+    (3.0, 4.0, 1e-6, 0.05),
+    (0.2, 5.0, 0.999, 0.1),
+    (0.05, 0.05, 0.5, 0.05),  # near 0
+    (300.0, 200.0, 0.6, 0.05),  # very large
+]
+
+
+@pytest.mark.parametrize("a, b, x, delta", BETA_CASES)
+def test_beta_matches_slsqp(a, b, x, delta):
+    ours = segment_log_bounds([BetaHead(t64(a), t64(b), t64(x))], delta)
+    theirs = ref.dirichlet_bounds_slsqp(np.array([a, b]), np.array([x, 1 - x]), delta)
+    assert_bounds(ours, theirs)
+
+
+@pytest.mark.parametrize(
+    "k, b, x, delta",
+    [
+        (2.0, 1.0, 3.0, 0.05),
+        (0.5, 2.0, 0.01, 0.05),
+        (30.0, 3.0, 10.0, 0.02),
+        (1.0, 1.0, 1e-5, 0.1),
+        (0.05, 1.0, 1e-3, 0.05),
+        (500.0, 50.0, 10.5, 0.05),
+    ],
+)
+def test_gamma_matches_slsqp(k, b, x, delta):
+    ours = segment_log_bounds([GammaHead(t64(k), t64(b), t64(x))], delta)
+    assert_bounds(ours, ref.gamma_bounds_slsqp(k, b, x, delta))
+
+
+@pytest.mark.parametrize(
+    "alpha, x",
+    [
+        ([1.0, 2.0, 3.0], [0.2, 0.3, 0.5]),
+        ([0.3, 0.3, 0.3, 0.3], [0.97, 0.01, 0.01, 0.01]),  # one-hot-like
+        ([20.0, 5.0, 1.0], [0.5, 0.3, 0.2]),
+    ],
+)
+def test_dirichlet_matches_slsqp(alpha, x):
+    alpha, x = np.array(alpha), np.array(x)
+    head = DirichletHead(torch.tensor(alpha)[None], torch.tensor(np.log(x))[None])
+    ours = segment_log_bounds([head], 0.05)
+    assert_bounds(ours, ref.dirichlet_bounds_slsqp(alpha, x, 0.05))
+
+
+def test_a_beta_is_the_dirichlet_of_two():
+    a, b = t64(0.7, 3.0, 12.0), t64(2.0, 0.4, 9.0)
+    x = t64(0.3, 0.9, 0.55)
+    beta = segment_log_bounds([BetaHead(a[:, None], b[:, None], x[:, None])], 0.04)
+    log_x = torch.stack([x.log(), torch.log1p(-x)], -1)[:, None]
+    dirichlet = segment_log_bounds([DirichletHead(torch.stack([a, b], -1)[:, None], log_x)], 0.04)
+    for ours, theirs in zip(beta, dirichlet):
+        torch.testing.assert_close(ours, theirs, rtol=1e-12, atol=0)
+
+
+def test_the_closed_form_heads_are_the_exact_composite_solver():
+    """Gaussian coordinates and categorical heads on the segment: composite_log_bounds'
+    range (its own solver), to float64 round-off where the ratio stays above e^-20 (next
+    to a categorical pole the segment's ``1 + t a`` loses the digits that
+    composite_log_bounds keeps, which is why policies of those heads alone keep it)."""
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(64, 3, generator=g, dtype=F64) * 1.5
+    log_prob = -torch.rand(64, 2, generator=g, dtype=F64) * 4
+    for delta in (0.003, 0.05, 0.7):
+        ours = segment_log_bounds([GaussianHead(z), CategoricalHead(log_prob)], delta)
+        theirs = composite_log_bounds(z, log_prob, delta)
+        keep = theirs[0] > -20
+        assert keep.float().mean() > 0.5
+        for a, b in zip(ours, theirs):
+            torch.testing.assert_close(a[keep], b[keep], rtol=1e-9, atol=1e-12)
+
+
+def test_a_composite_of_beta_gamma_and_categorical_matches_slsqp():
+    """One t for all heads: against SLSQP over every head's own parameters at once."""
+    a, b, x = 2.0, 3.0, 0.8
+    k, rate, y = 1.5, 2.0, 1.7
+    p = np.array([0.6, 0.3, 0.1])
+    taken = 2
+    delta = 0.06
+    heads = [
+        BetaHead(t64(a), t64(b), t64(x)),
+        GammaHead(t64(k), t64(rate), t64(y)),
+        CategoricalHead(torch.tensor([math.log(p[taken])], dtype=F64)),
+    ]
+    ours = segment_log_bounds(heads, delta)
+    base = (
+        ref.dirichlet_log_density(np.array([a, b]), np.array([x, 1 - x]))
+        + ref.gamma_log_density(k, rate, y)
+        + math.log(p[taken])
+    )
+
+    def parts(v):
+        e = np.exp(np.clip(v[:4], -700, 700))
+        logits = v[4:]
+        log_q = logits - logits.max() - math.log(np.exp(logits - logits.max()).sum())
+        return e, log_q
+
+    def log_ratio(v):
+        e, log_q = parts(v)
+        new = (
+            ref.dirichlet_log_density(e[:2], np.array([x, 1 - x]))
+            + ref.gamma_log_density(e[2], e[3], y)
+            + log_q[taken]
+        )
+        return new - base
+
+    def kl(v):
+        e, log_q = parts(v)
+        return (
+            ref.dirichlet_kl(np.array([a, b]), e[:2])
+            + ref.gamma_kl(k, rate, e[2], e[3])
+            + float((p * (np.log(p) - log_q)).sum())
+        )
+
+    x0 = np.concatenate([np.log([a, b, k, rate]), np.log(p)])
+    assert_bounds(ours, ref.bounds_slsqp(log_ratio, kl, x0, delta, restarts=8))
+
+
+def test_multi_binary_is_one_joint_range():
+    """Independent(Bernoulli): the joint range of its coordinates (each a two-action
+    categorical head), against SLSQP over every coordinate's logits."""
+    probs = torch.tensor([[0.8, 0.3, 0.55]], dtype=F64)
+    action = torch.tensor([[1.0, 1.0, 0.0]], dtype=F64)
+    dist = D.Independent(D.Bernoulli(probs=probs), 1)
+    log_prob = dist.log_prob(action)
+    lo, hi = trgppo_log_bounds(dist, action, log_prob, 0.05, 0.2, truncate=False)
+    p = probs[0].numpy()
+    taken_p = [[1 - q, q] for q in p]
+    theirs = ref.composite_bounds_slsqp(np.zeros(0), taken_p, [1, 1, 0], 0.05)
+    assert_bounds((lo, hi), theirs, rtol=1e-7)
+
+
+def test_bernoulli_logits_of_thirty():
+    """Bernoulli logits of +-30: the taken action's probability at 1 - 1e-13 or 1e-13."""
+    logits = torch.tensor([[30.0, -30.0, 30.0]], dtype=F64)
+    action = torch.tensor([[1.0, 1.0, 0.0]], dtype=F64)
+    dist = D.Independent(D.Bernoulli(logits=logits), 1)
+    lo, hi = trgppo_log_bounds(dist, action, dist.log_prob(action), 0.05, 0.2, truncate=False)
+    assert torch.isfinite(lo).all() and torch.isfinite(hi).all()
+    assert float(lo) < 0 < float(hi)
+    # the rare action (p = e^-30) dominates: its ratio may grow to about delta / p
+    assert float(hi) > 20
+
+
+@pytest.mark.parametrize("delta", [0.001, 0.02, 0.2, 1.0])
+def test_the_range_grows_with_delta_and_the_kl_at_the_bounds_is_delta(delta):
+    g = torch.Generator().manual_seed(1)
+    a = torch.exp(torch.randn(200, 1, generator=g, dtype=F64))
+    b = torch.exp(torch.randn(200, 1, generator=g, dtype=F64))
+    x = torch.rand(200, 1, generator=g, dtype=F64).clamp(1e-6, 1 - 1e-6)
+    head = BetaHead(a, b, x)
+    lo, hi = segment_log_bounds([head], delta)
+    lo2, hi2 = segment_log_bounds([BetaHead(a, b, x)], delta * 1.5)
+    assert (lo2 < lo).all() and (hi2 > hi).all()
+    # the head's last solution is the lower and upper bounds' policies: KL = delta
+    old = D.Dirichlet(head.alpha_old)
+    kl = D.kl_divergence(old, D.Dirichlet(head.alpha)).sum(-1)
+    torch.testing.assert_close(kl, torch.full_like(kl, delta), rtol=1e-7, atol=1e-12)
+
+
+def test_batches_of_size_zero_and_one_and_float32():
+    empty = BetaHead(torch.ones(0, 1, dtype=F64), torch.ones(0, 1, dtype=F64), torch.ones(0, 1))
+    lo, hi = segment_log_bounds([empty], 0.05)
+    assert lo.shape == hi.shape == (0,)
+    one = BetaHead(t64(2.0)[None], t64(2.0)[None], t64(0.3)[None])
+    assert segment_log_bounds([one], 0.05)[1].shape == (1,)
+    # float32 parameters and actions: computed in float64, returned in float32, to
+    # float32's rounding of the float64 range
+    dist = D.Beta(torch.tensor([2.0, 0.5]), torch.tensor([3.0, 0.5]))
+    action = torch.tensor([0.7, 1.0])  # 1.0: a float32 sample rounded onto the edge
+    lo32, hi32 = trgppo_log_bounds(dist, action, dist.log_prob(action), 0.05, 0.2)
+    assert lo32.dtype == torch.float32 and torch.isfinite(hi32).all()
+    d64 = D.Beta(dist.concentration1.double(), dist.concentration0.double())
+    lo64, hi64 = trgppo_log_bounds(d64, action[:1].double(), d64.log_prob(action[:1].double()),
+                                   0.05, 0.2)  # fmt: skip
+    torch.testing.assert_close(hi32[:1], hi64.float()[:1])
+    torch.testing.assert_close(lo32[:1], lo64.float()[:1])
+
+
+def test_an_action_outside_the_support_is_named():
+    dist = D.Beta(torch.tensor([2.0]), torch.tensor([3.0]))
+    with pytest.raises(ValueError, match="outside the support"):
+        trgppo_log_bounds(dist, torch.tensor([1.5]), torch.zeros(1), 0.05, 0.2)
+    dist = D.Gamma(torch.tensor([2.0]), torch.tensor([-1.0]), validate_args=False)
+    with pytest.raises(ValueError, match="rate that is not positive"):
+        trgppo_log_bounds(dist, torch.tensor([1.5]), torch.zeros(1), 0.05, 0.2)
+
+
+def test_a_distribution_outside_every_family_is_named():
+    dist = D.Kumaraswamy(torch.tensor([2.0]), torch.tensor([3.0]))
+    with pytest.raises(NotImplementedError, match=r"Kumaraswamy.*Adding a family"):
+        trgppo_log_bounds(dist, torch.tensor([0.5]), torch.zeros(1), 0.05, 0.2)
+
+
+def _auto_case(seed=0, n=300):
+    g = torch.Generator().manual_seed(seed)
+    a = torch.exp(torch.randn(n, 2, generator=g, dtype=F64))
+    b = torch.exp(torch.randn(n, 2, generator=g, dtype=F64))
+    x = D.Beta(a, b).sample().clamp(1e-9, 1 - 1e-9)
+    k = torch.exp(torch.randn(n, 1, generator=g, dtype=F64))
+    y = D.Gamma(k, torch.ones_like(k)).sample().clamp_min(1e-12)
+    adv = torch.randn(n, generator=g, dtype=F64)
+    return a, b, x, k, y, adv
+
+
+@pytest.mark.parametrize("eps", [0.2, (0.1, 0.3)])
+def test_auto_delta_leaves_no_range_narrower_than_ppo_on_its_side(eps):
+    a, b, x, k, y, adv = _auto_case()
+    low, high = (eps, eps) if isinstance(eps, float) else eps
+    log_low, log_high = math.log1p(-low), math.log1p(high)
+
+    def heads():
+        return [BetaHead(a, b, x), GammaHead(k, torch.ones_like(k), y)]
+
+    delta = segment_delta_from_epsilon(heads(), adv, log_low, log_high)
+    lo, hi = segment_log_bounds(heads(), delta)
+    up, down = adv > 0, adv < 0
+    assert (hi[up] >= log_high - 1e-9).all()
+    assert (lo[down] <= log_low + 1e-9).all()
+    # and the rule is tight: the sample that set delta sits on PPO's side
+    need = segment_needed_kl(heads(), adv, log_low, log_high)
+    i = int(need.argmax())
+    edge = hi[i] if adv[i] > 0 else lo[i]
+    assert abs(float(edge) - (log_high if adv[i] > 0 else log_low)) < 1e-8
+
+
+def test_auto_delta_per_run_with_seed_dims():
+    a, b, x, _, _, adv = _auto_case(n=40)
+    dist = D.Independent(D.Beta(a.reshape(2, 20, 2), b.reshape(2, 20, 2)), 1)
+    action = x.reshape(2, 20, 2)
+    lp = dist.log_prob(action)
+    adv = adv.reshape(2, 20, 1)
+    lo, hi = trgppo_log_bounds(
+        dist, action, lp, "auto", 0.2, advantage=adv, truncate=False, seed_dims=1
+    )
+    for run in range(2):
+        d_run = D.Independent(D.Beta(a.reshape(2, 20, 2)[run], b.reshape(2, 20, 2)[run]), 1)
+        lo_r, hi_r = trgppo_log_bounds(
+            d_run, action[run], lp[run], "auto", 0.2, advantage=adv[run], truncate=False
+        )
+        torch.testing.assert_close(hi[run], hi_r, rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(lo[run], lo_r, rtol=1e-10, atol=1e-12)
+
+
+# --------------------------------------------------------------------------------------
+# Through the loss: actors of every family, one-line swaps of ClipPPOLoss
+# --------------------------------------------------------------------------------------
+
+
+class _Params(torch.nn.Module):
+    def __init__(self, n_out: int, n_params: int):
+        super().__init__()
+        self.n_params = n_params
+        self.linear = torch.nn.Linear(3, n_out * n_params)
+
+    def forward(self, obs):
+        out = torch.nn.functional.softplus(self.linear(obs)) + 0.3
+        return out.chunk(self.n_params, -1)
+
+
+def independent_beta(concentration1, concentration0):
+    return D.Independent(D.Beta(concentration1, concentration0), 1)
+
+
+def independent_gamma(concentration, rate):
+    return D.Independent(D.Gamma(concentration, rate), 1)
+
+
+def multi_binary(logits):
+    return D.Independent(D.Bernoulli(logits=logits), 1)
+
+
+ACTORS = {
+    "beta": (independent_beta, ["concentration1", "concentration0"]),
+    "gamma": (independent_gamma, ["concentration", "rate"]),
+    "dirichlet": (D.Dirichlet, ["concentration"]),
+    "multi_binary": (multi_binary, ["logits"]),
+}
+
+
+def _actor(kind: str):
+    cls, keys = ACTORS[kind]
+    module = _Params(3, len(keys))
+    if kind == "multi_binary":
+        module = torch.nn.Linear(3, 3)
+    net = TensorDictModule(module, ["observation"], keys)
+    return ProbabilisticActor(net, keys, distribution_class=cls, return_log_prob=True)
+
+
+def _batch(actor, n=32, seed=0):
+    torch.manual_seed(seed)
+    with torch.no_grad():
+        td = actor(TensorDict(observation=torch.randn(n, 3), batch_size=[n]))
+    td["advantage"] = torch.randn(n, 1)
+    td["value_target"] = torch.randn(n, 1)
+    return td
+
+
+@pytest.mark.parametrize("kind", sorted(ACTORS))
+def test_the_loss_trains_every_family(kind):
+    actor = _actor(kind)
+    critic = ValueOperator(torch.nn.Linear(3, 1), ["observation"])
+    td = _batch(actor)
+    loss = TRGClipPPOLoss(actor, critic, delta="auto", clip_epsilon=0.2)
+    params = list(actor.parameters())
+    opt = torch.optim.Adam(params, lr=0.05)
+    for _ in range(5):
+        out = loss(td.clone())
+        total = out["loss_objective"] + out["loss_critic"] + out["loss_entropy"]
+        opt.zero_grad()
+        total.backward()
+        assert all(torch.isfinite(p.grad).all() for p in params)
+        opt.step()
+    # after five steps some ratios left PPO's range: the TRGPPO range decided the clip
+    stored = KLToClip(actor, delta="auto", clip_epsilon=0.2)(td.clone())
+    assert stored["clip_log_high"].shape == td["advantage"].shape[:-1]
+    assert (stored["clip_log_high"] >= math.log1p(0.2) - 1e-6).all()
+    assert (stored["clip_log_low"] <= math.log1p(-0.2) + 1e-6).all()
+    assert torch.isfinite(out["clip_fraction"]) and torch.isfinite(out["kl_approx"])
+
+
+def test_a_composite_of_beta_gaussian_and_categorical_heads():
+    def make(obs):
+        n = obs.shape[0]
+        return (
+            torch.full((n, 2), 2.0),
+            torch.full((n, 2), 3.0),
+            torch.zeros(n, 1),
+            torch.ones(n, 1),
+            torch.zeros(n, 4),
+        )
+
+    keys = [
+        ("params", "beta", "concentration1"),
+        ("params", "beta", "concentration0"),
+        ("params", "gauss", "loc"),
+        ("params", "gauss", "scale"),
+        ("params", "cat", "logits"),
+    ]
+    net = TensorDictModule(make, ["observation"], keys)
+
+    def composite(params):
+        return CompositeDistribution(
+            params,
+            distribution_map={"beta": independent_beta, "gauss": D.Normal, "cat": D.Categorical},
+            name_map={"beta": "a_beta", "gauss": "a_gauss", "cat": "a_cat"},
+        )
+
+    from tensordict.nn import ProbabilisticTensorDictModule, ProbabilisticTensorDictSequential
+
+    actor = ProbabilisticTensorDictSequential(
+        net,
+        ProbabilisticTensorDictModule(
+            ["params"], ["a_beta", "a_gauss", "a_cat"], distribution_class=composite,
+            return_log_prob=True,
+        ),
+    )  # fmt: skip
+    td = _batch(actor, n=8)
+    dist = actor.get_dist(td)
+    out = KLToClip(actor, delta=0.05, clip_epsilon=0.2, truncate=False)(td.clone())
+    # the joint range of the three heads by the segment, from the heads' own parts
+    beta = dist.dists["a_beta"].base_dist
+    z = (td["a_gauss"].double() - 0.0) / 1.0
+    heads = [
+        GaussianHead(z.reshape(8, -1)),
+        CategoricalHead(dist.dists["a_cat"].log_prob(td["a_cat"]).double().reshape(8, 1)),
+        BetaHead(beta.concentration1.double(), beta.concentration0.double(),
+                 td["a_beta"].double(), torch.float32),
+    ]  # fmt: skip
+    lo, hi = segment_log_bounds(heads, 0.05)
+    torch.testing.assert_close(out["clip_log_high"], hi.float())
+    torch.testing.assert_close(out["clip_log_low"], lo.float())
