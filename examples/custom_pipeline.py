@@ -5,6 +5,11 @@ batch, right after GAE, and ``TRGClipPPOLoss`` replaces ``ClipPPOLoss``.
 
     python examples/custom_pipeline.py --env CartPole-v1 --frames 50000
     python examples/custom_pipeline.py --env InvertedPendulum-v5 --frames 50000
+    python examples/custom_pipeline.py --env InvertedPendulum-v5 --policy beta
+
+``--policy beta`` trains a Beta policy rescaled to the action box instead of the
+TanhNormal (Chou, Maturana and Scherer, ICML 2017): TRGPPO's range for it comes from the
+segment theorem (docs/math.rst), the line is the same.
 """
 
 from __future__ import annotations
@@ -12,7 +17,8 @@ from __future__ import annotations
 import argparse
 
 import torch
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.nn import InteractionType, NormalParamExtractor, TensorDictModule
+from torch import distributions as D
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, ReplayBuffer
@@ -38,7 +44,27 @@ def mlp(n_in: int, n_out: int) -> nn.Module:
     )
 
 
-def make_actor_critic(env):
+class ScaledBeta(D.TransformedDistribution):
+    """Independent Beta coordinates rescaled to the action box ``[low, high]``."""
+
+    def __init__(self, concentration1, concentration0, low, high):
+        base = D.Independent(D.Beta(concentration1, concentration0), 1)
+        super().__init__(base, [D.AffineTransform(low, high - low, event_dim=1)])
+
+    @property
+    def deterministic_sample(self):
+        return self.transforms[0](self.base_dist.mean)
+
+
+class BetaParams(nn.Module):
+    """``(concentration1, concentration0)``, both above 1: unimodal Betas."""
+
+    def forward(self, x):
+        c1, c0 = (nn.functional.softplus(x) + 1.0).chunk(2, -1)
+        return c1, c0
+
+
+def make_actor_critic(env, policy: str = "tanh_normal"):
     obs_dim = env.observation_spec["observation"].shape[-1]
     action_spec = env.action_spec
     if action_spec.domain == "discrete":
@@ -49,6 +75,21 @@ def make_actor_critic(env):
             ["logits"],
             spec=action_spec,
             distribution_class=OneHotCategorical,
+            return_log_prob=True,
+        )
+    elif policy == "beta":
+        act_dim = action_spec.shape[-1]
+        keys = ["concentration1", "concentration0"]
+        net = TensorDictModule(
+            nn.Sequential(mlp(obs_dim, 2 * act_dim), BetaParams()), ["observation"], keys
+        )
+        actor = ProbabilisticActor(
+            net,
+            keys,
+            spec=action_spec,
+            distribution_class=ScaledBeta,
+            distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+            default_interaction_type=InteractionType.RANDOM,
             return_log_prob=True,
         )
     else:
@@ -80,11 +121,12 @@ def train(
     seed=0,
     delta="auto",
     log_every=5,
+    policy="tanh_normal",
 ):
     """Train TRGPPO; returns the mean return of the episodes in the last 20% of batches."""
     torch.manual_seed(seed)
     env = make_env(env_name, seed)
-    actor, critic = make_actor_critic(env)
+    actor, critic = make_actor_critic(env, policy)
     # a feed-forward actor needs no InitTracker or primer (TorchRL 0.15 warns for any
     # policy unless told whether to add them)
     collector = Collector(
@@ -127,7 +169,8 @@ def train(
             recent = finished.mean().item() if finished.numel() else float("nan")
             print(
                 f"batch {i + 1:4d}/{n_batches}  frames {(i + 1) * frames_per_batch:7d}  "
-                f"return {recent:8.1f}  clip range u mean {out['clip_upper_mean']:.3f}  "
+                f"return {recent:8.1f}  clip range [l mean {out['clip_lower_mean']:.3f}, "
+                f"u mean {out['clip_upper_mean']:.3f}, u max {out['clip_upper_max']:.3f}]  "
                 f"kl max {out['kl_max']:.4f}  clip frac {out['clip_fraction']:.3f}"
             )
     collector.shutdown()
@@ -140,9 +183,10 @@ def main():
     parser.add_argument("--frames", type=int, default=50_000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--delta", default="auto")
+    parser.add_argument("--policy", default="tanh_normal", choices=["tanh_normal", "beta"])
     args = parser.parse_args()
     delta = args.delta if args.delta == "auto" else float(args.delta)
-    final = train(args.env, args.frames, seed=args.seed, delta=delta)
+    final = train(args.env, args.frames, seed=args.seed, delta=delta, policy=args.policy)
     print(f"mean return over the last 20% of training: {final:.1f}")
 
 

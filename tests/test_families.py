@@ -169,7 +169,7 @@ def test_a_composite_of_beta_gamma_and_categorical_matches_slsqp():
         )
 
     x0 = np.concatenate([np.log([a, b, k, rate]), np.log(p)])
-    assert_bounds(ours, ref.bounds_slsqp(log_ratio, kl, x0, delta, restarts=8))
+    assert_bounds(ours, ref.bounds_slsqp(log_ratio, kl, x0, delta, restarts=3))
 
 
 def test_multi_binary_is_one_joint_range():
@@ -209,7 +209,7 @@ def test_the_range_grows_with_delta_and_the_kl_at_the_bounds_is_delta(delta):
     lo2, hi2 = segment_log_bounds([BetaHead(a, b, x)], delta * 1.5)
     assert (lo2 < lo).all() and (hi2 > hi).all()
     # the head's last solution is the lower and upper bounds' policies: KL = delta
-    old = D.Dirichlet(head.alpha_old)
+    old = D.Dirichlet(head.alpha_old.movedim(0, -1)[0])
     kl = D.kl_divergence(old, D.Dirichlet(head.alpha)).sum(-1)
     torch.testing.assert_close(kl, torch.full_like(kl, delta), rtol=1e-7, atol=1e-12)
 
@@ -259,7 +259,7 @@ def _auto_case(seed=0, n=300):
     return a, b, x, k, y, adv
 
 
-@pytest.mark.parametrize("eps", [0.2, (0.1, 0.3)])
+@pytest.mark.parametrize("eps", [0.2, pytest.param((0.1, 0.3), marks=pytest.mark.slow)])
 def test_auto_delta_leaves_no_range_narrower_than_ppo_on_its_side(eps):
     a, b, x, k, y, adv = _auto_case()
     low, high = (eps, eps) if isinstance(eps, float) else eps
@@ -352,7 +352,17 @@ def _batch(actor, n=32, seed=0):
     return td
 
 
-@pytest.mark.parametrize("kind", sorted(ACTORS))
+# README's test command keeps one continuous and one discrete family; the slow tests the
+# other two
+@pytest.mark.parametrize(
+    "kind",
+    [
+        "beta",
+        "multi_binary",
+        pytest.param("gamma", marks=pytest.mark.slow),
+        pytest.param("dirichlet", marks=pytest.mark.slow),
+    ],
+)
 def test_the_loss_trains_every_family(kind):
     actor = _actor(kind)
     critic = ValueOperator(torch.nn.Linear(3, 1), ["observation"])

@@ -87,6 +87,7 @@ __all__ = [
     "is_discrete",
     "is_multi_binary",
     "is_segment_family",
+    "unwrap",
     "needs_advantage",
     "old_distribution",
     "policy_kl",
@@ -115,22 +116,31 @@ def is_discrete(dist: D.Distribution) -> bool:
     return isinstance(dist, _DISCRETE)
 
 
-def _unwrap(dist: D.Distribution) -> D.Distribution:
-    while isinstance(dist, D.Independent):
+def unwrap(dist: D.Distribution, action: torch.Tensor | None = None):
+    """The base of ``dist`` below its ``Independent`` and ``TransformedDistribution``
+    wrappers, and (with ``action``) the action mapped back to it through the transforms'
+    inverses: ``(base, base_action)``. A bijection changes neither the ratio nor the KL,
+    so a Beta rescaled to ``[low, high]`` by an ``AffineTransform`` has the Beta's range.
+    Without ``action``, the base alone."""
+    while isinstance(dist, (D.Independent, D.TransformedDistribution)):
+        if isinstance(dist, D.TransformedDistribution) and action is not None:
+            for transform in reversed(dist.transforms):
+                action = transform.inv(action)
         dist = dist.base_dist
-    return dist
+    return dist if action is None else (dist, action)
 
 
 def is_multi_binary(dist: D.Distribution) -> bool:
     """Whether ``dist`` is an ``Independent(Bernoulli)``: multi-binary actions, one joint
     ratio, each coordinate a categorical head of the joint range."""
-    return isinstance(dist, D.Independent) and isinstance(_unwrap(dist), D.Bernoulli)
+    return isinstance(dist, D.Independent) and isinstance(unwrap(dist), D.Bernoulli)
 
 
 def is_segment_family(dist: D.Distribution) -> bool:
-    """Whether ``dist`` (or the base of an ``Independent``) is a ``Beta``, ``Dirichlet`` or
+    """Whether ``dist`` (or the base below its ``Independent`` and
+    ``TransformedDistribution`` wrappers, :func:`unwrap`) is a ``Beta``, ``Dirichlet`` or
     ``Gamma``, whose range :mod:`torchrl_trgppo.families` solves along the segment."""
-    return isinstance(_unwrap(dist), _SEGMENT_FAMILIES)
+    return isinstance(unwrap(dist), _SEGMENT_FAMILIES)
 
 
 def _no_family(name: str, dist: D.Distribution) -> NotImplementedError:
@@ -148,8 +158,8 @@ def segment_head(dist: D.Distribution, action: torch.Tensor, batch_shape: torch.
     (or an ``Independent`` of one) at the taken ``action``, in float64, its coordinates
     flattened beyond ``batch_shape`` (each a further independent coordinate of the joint
     policy, as a composite's extra dimensions are)."""
-    base = _unwrap(dist)
     dtype = action.dtype if action.is_floating_point() else torch.float64
+    base, action = unwrap(dist, action)
 
     def flat(x, event: int = 0):
         x = x.to(torch.float64)
@@ -171,7 +181,7 @@ def _check_support(name: str, dist: D.Distribution, action: torch.Tensor) -> Non
     # which must not hide an action from elsewhere
     if action.device.type == "meta":
         return
-    base = _unwrap(dist)
+    base, action = unwrap(dist, action)
     params = [getattr(base, k) for k in ("concentration", "concentration0", "concentration1",
                                          "rate") if hasattr(base, k)]  # fmt: skip
     ok = bool(base.support.check(action).all()) and all(
@@ -699,7 +709,7 @@ def segment_trgppo_log_bounds(
     heads = []
     for dist, action in parts:
         if is_multi_binary(dist):
-            lp = _unwrap(dist).log_prob(action)
+            lp = unwrap(dist).log_prob(action)
             log_probs.append(lp.reshape(*batch_shape, -1).to(torch.float64))
         else:
             heads.append(segment_head(dist, action, batch_shape))
@@ -972,7 +982,7 @@ def _heads_dtype(dist: CompositeDistribution) -> torch.dtype:
     # log-prob's
     dtypes = []
     for head in dist.dists.values():
-        base = _unwrap(head)
+        base = unwrap(head)
         if is_discrete(base):
             dtypes.append(base.logits.dtype)
         elif is_segment_family(base):

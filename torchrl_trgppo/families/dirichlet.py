@@ -30,31 +30,38 @@ _COLD_STEPS = 30
 _MAX_LOG_STEP = 2.0
 
 
+# The K concentrations of a Dirichlet lie along the FIRST dimension here: torch sums a
+# short last dimension about 15 times slower than it adds the slabs of a first one
+# (1.2 ms against 0.08 ms for 49k float64 values with K = 2, one thread), and the Newton
+# steps sum over K several times each.
+
+
 def _fisher_solve(alpha: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-    """``I(alpha)^{-1} w`` over the last dimension, ``I = diag(q) - c 1 1^T``,
+    """``I(alpha)^{-1} w`` over the first dimension (``K``), ``I = diag(q) - c 1 1^T``,
     ``q = psi'(alpha)``, ``c = psi'(alpha_0)``: ``w / q + c (sum w / q) / (1 - c sum 1 /
     q) / q``."""
     q = torch.polygamma(1, alpha)
-    c = torch.polygamma(1, alpha.sum(-1, keepdim=True))
+    c = torch.polygamma(1, alpha.sum(0))
     wq = w / q
-    denom = 1.0 - c * (1.0 / q).sum(-1, keepdim=True)
-    return wq + c * wq.sum(-1, keepdim=True) / denom / q
+    denom = 1.0 - c * (1.0 / q).sum(0)
+    return wq + (c * wq.sum(0) / denom) / q
 
 
 def dirichlet_mean_to_natural(mu: torch.Tensor, alpha: torch.Tensor, steps: int) -> torch.Tensor:
-    """The concentrations whose ``psi(alpha) - psi(alpha_0)`` is ``mu`` (``[..., K]``), by
-    ``steps`` capped Newton steps on ``log alpha`` from ``alpha``."""
+    """The concentrations whose ``psi(alpha) - psi(alpha_0)`` is ``mu`` (``[K, ...]``, the
+    ``K`` concentrations first), by ``steps`` capped Newton steps on ``log alpha`` from
+    ``alpha``."""
     log_alpha = torch.log(alpha)
     for _ in range(steps):
         alpha = torch.exp(log_alpha)
-        g = torch.digamma(alpha) - torch.digamma(alpha.sum(-1, keepdim=True)) - mu
+        g = torch.digamma(alpha) - torch.digamma(alpha.sum(0)) - mu
         step = (_fisher_solve(alpha, g) / alpha).clamp(-_MAX_LOG_STEP, _MAX_LOG_STEP)
         log_alpha = log_alpha - torch.where(torch.isfinite(step), step, 0.0)
     return torch.exp(log_alpha)
 
 
 def _log_partition(alpha: torch.Tensor) -> torch.Tensor:
-    return torch.lgamma(alpha).sum(-1) - torch.lgamma(alpha.sum(-1))
+    return torch.lgamma(alpha).sum(0) - torch.lgamma(alpha.sum(0))
 
 
 class DirichletHead:
@@ -68,35 +75,41 @@ class DirichletHead:
     """
 
     def __init__(self, concentration: torch.Tensor, log_action: torch.Tensor):
-        self.alpha_old = concentration
-        self.mu_old = torch.digamma(concentration) - torch.digamma(
-            concentration.sum(-1, keepdim=True)
-        )
-        self.v = log_action - self.mu_old
-        self.log_partition_old = _log_partition(concentration)
-        self.alpha = None  # the last solution, the next start
+        # [K, 1, *B, n]: the concentrations first, then a place for the solver's sides
+        alpha = concentration.movedim(-1, 0).unsqueeze(1).contiguous()
+        self.alpha_old = alpha
+        self.mu_old = torch.digamma(alpha) - torch.digamma(alpha.sum(0))
+        self.v = log_action.movedim(-1, 0).unsqueeze(1) - self.mu_old
+        self.log_partition_old = _log_partition(alpha)
+        self.last = None  # the last solution, the next start ([K, *side, *B, n])
+
+    @property
+    def alpha(self) -> torch.Tensor | None:
+        """The last call's concentrations, ``[*side, *B, n, K]``."""
+        return None if self.last is None else self.last.movedim(0, -1)
 
     def curvature(self) -> torch.Tensor:
-        return (self.v * _fisher_solve(self.alpha_old, self.v)).sum((-1, -2))
+        return (self.v * _fisher_solve(self.alpha_old, self.v)).sum(0).sum(-1).squeeze(0)
 
     def along(self, t: torch.Tensor, one_minus_t: torch.Tensor) -> SegmentPoint:
-        t, omt = t[..., None, None], one_minus_t[..., None, None]
+        t, omt = t[None, ..., None], one_minus_t[None, ..., None]
         v = self.v
         # mu(t), from whichever end is nearer (its digits next to t = 1)
         mu = torch.where(t <= 0.5, self.mu_old + t * v, (self.mu_old + v) - omt * v)
-        inside = (torch.logsumexp(mu, -1) < 0).all(-1)
-        mu = torch.where(inside[..., None, None], mu, self.mu_old)
-        if self.alpha is None or self.alpha.shape != mu.shape:
+        inside_each = torch.logsumexp(mu, 0) < 0
+        mu = torch.where(inside_each, mu, self.mu_old)
+        if self.last is None or self.last.shape != mu.shape:
             start, steps = self.alpha_old.expand(mu.shape), _COLD_STEPS
         else:
-            start, steps = self.alpha, _WARM_STEPS
+            start, steps = self.last, _WARM_STEPS
         alpha = dirichlet_mean_to_natural(mu, start, steps)
-        self.alpha = alpha
+        self.last = alpha
         d_theta = alpha - self.alpha_old
-        kl = _log_partition(alpha) - self.log_partition_old - (d_theta * self.mu_old).sum(-1)
-        lin = (d_theta * v).sum(-1)
-        info = (v * _fisher_solve(alpha, v)).sum(-1)
+        kl = _log_partition(alpha) - self.log_partition_old - (d_theta * self.mu_old).sum(0)
+        lin = (d_theta * v).sum(0)
+        info = (v * _fisher_solve(alpha, v)).sum(0)
         # log r = (theta - theta_old) . v - KL
+        inside = inside_each.all(-1)
         return SegmentPoint(kl.sum(-1), (lin - kl).sum(-1), info.sum(-1), inside)
 
 
