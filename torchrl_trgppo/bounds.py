@@ -87,7 +87,6 @@ __all__ = [
     "is_discrete",
     "is_multi_binary",
     "is_segment_family",
-    "unwrap",
     "needs_advantage",
     "old_distribution",
     "policy_kl",
@@ -99,6 +98,7 @@ __all__ = [
     "stored_gaussian",
     "stored_gaussian_params",
     "trgppo_log_bounds",
+    "unwrap",
     "whiten",
     "whiten_action",
 ]
