@@ -436,3 +436,20 @@ def test_a_composite_of_beta_gaussian_and_categorical_heads():
     lo, hi = segment_log_bounds(heads, 0.05)
     torch.testing.assert_close(out["clip_log_high"], hi.float())
     torch.testing.assert_close(out["clip_log_low"], lo.float())
+
+
+@pytest.mark.parametrize("delta", [0.01, 1.0])
+def test_the_fixed_steps_reach_the_converged_range(delta):
+    """The default steps against 150: six-coordinate Betas and Gammas of random
+    concentrations, both sides (the steps' table in families/segment.py)."""
+    g = torch.Generator().manual_seed(3)
+    a = torch.exp(torch.randn(256, 6, generator=g, dtype=F64))
+    b = torch.exp(torch.randn(256, 6, generator=g, dtype=F64))
+    x = D.Beta(a, b).sample().clamp(1e-12, 1 - 1e-12)
+    k = torch.exp(torch.randn(256, 6, generator=g, dtype=F64))
+    y = D.Gamma(k, torch.ones_like(k)).sample().clamp_min(1e-12)
+    for make in (lambda: BetaHead(a, b, x), lambda: GammaHead(k, torch.ones_like(k), y)):
+        ours = segment_log_bounds([make()], delta)
+        converged = segment_log_bounds([make()], delta, steps=150)
+        for u, v in zip(ours, converged):
+            torch.testing.assert_close(u, v, rtol=1e-10, atol=1e-12)

@@ -52,10 +52,11 @@ __all__ = [
     "segment_point",
 ]
 
-# Newton steps of the outer solve in eta, safeguarded by bisection: from the
-# second-order start 8-16 reach float64 round-off (tests/test_families.py checks the
-# bounds against scipy to 1e-8); the rest are margin for the starts far from the root
-_SEGMENT_STEPS = 40
+# Newton steps of the outer solve in eta, safeguarded by bisection, each with 6 warm
+# Newton steps of a numerical family's map: 20 bring 2048 six-coordinate Betas
+# (concentrations e^N(0,1)) within 1e-12 of a 150-step solve at delta = 0.01 to 1
+# (tests/test_families.py checks the bounds against scipy to 1e-8); 4 more are margin
+_SEGMENT_STEPS = 24
 # eta's range on either side: t = sigmoid(eta) above reaches 1 - 1e-26, below the edge
 # to the same relative distance (or |t| up to e^60 where the segment has no edge)
 _MAX_ETA = 60.0
@@ -134,6 +135,26 @@ def _t_of_eta(eta: torch.Tensor, upper: torch.Tensor, end: torch.Tensor | None):
     return t, torch.where(upper, ym, 1.0 - t_low), torch.where(upper, y * ym, dt_low)
 
 
+def _bisect(low, high, upper, end):
+    # the bracket's midpoint in eta or in t, whichever is the larger eta: in eta alone a
+    # root next to a head's edge (f = inf beyond it) is approached by halving from a far
+    # low end, one bit per step; in t alone the digits of 1 - t near t = 1 are lost
+    mid = (low + high) * 0.5
+    t_low, _, _ = _t_of_eta(low, upper, end)
+    t_high, _, _ = _t_of_eta(high, upper, end)
+    t_mid = (t_low + t_high) * 0.5
+    if end is None:
+        scale = torch.ones_like(t_mid)
+    else:
+        scale = torch.where(torch.isfinite(end), -end, 1.0)
+    y = torch.where(upper, t_mid, -t_mid / scale)
+    logit = torch.log(y) - torch.log1p(-y)
+    by_t = torch.where(upper, logit, torch.log(y))
+    if end is not None:
+        by_t = torch.where(upper | ~torch.isfinite(end), by_t, logit)
+    return torch.where(torch.isfinite(by_t), torch.maximum(mid, by_t), mid)
+
+
 def _solve(heads, f_of, eta, upper, steps: int, end):
     """Roots of the increasing ``f_of(point, t, 1 - t) -> (f, df/dt)`` in ``eta`` by safeguarded
     Newton steps: a bracket of the largest ``eta`` seen with ``f < 0`` and the smallest
@@ -150,8 +171,8 @@ def _solve(heads, f_of, eta, upper, steps: int, end):
         low = torch.where(f < 0, torch.maximum(low, eta), low)
         high = torch.where(f > 0, torch.minimum(high, eta), high)
         new = eta - f / (slope * dt)
-        bad = ~torch.isfinite(new) | (new <= low) | (new >= high)
-        new = torch.where(bad, (low + high) * 0.5, new)
+        bad = ~torch.isfinite(new) | (new < low) | (new > high)
+        new = torch.where(bad, _bisect(low, high, upper, end), new)
         eta = torch.where(f == 0, eta, new)
     # the last iterate where it is inside, else the bracket's inner end (KL < delta)
     t, omt, _ = _t_of_eta(eta, upper, end)
