@@ -23,9 +23,13 @@ from torchrl_trgppo.families.segment import SegmentPoint
 
 __all__ = ["BetaHead", "DirichletHead", "dirichlet_mean_to_natural"]
 
-# Newton steps per call from the previous call's solution (the solver's iterates move
-# little near the root), and from the old policy's concentrations in the first call
+# Newton steps per call from the previous call's solution: 6 in a solve's first calls,
+# where the solver's iterates still move far, then 2 (its iterates move little near the
+# root, and the map converges quadratically from there); 30 from the old policy's
+# concentrations in the first call of all
 _WARM_STEPS = 6
+_WARM_CALLS = 6
+_NEAR_STEPS = 2
 _COLD_STEPS = 30
 _MAX_LOG_STEP = 2.0
 
@@ -82,6 +86,11 @@ class DirichletHead:
         self.v = log_action.movedim(-1, 0).unsqueeze(1) - self.mu_old
         self.log_partition_old = _log_partition(alpha)
         self.last = None  # the last solution, the next start ([K, *side, *B, n])
+        self.calls = 0
+
+    def restart(self) -> None:
+        """A new solve begins: the next calls take the far steps again."""
+        self.calls = 0
 
     @property
     def alpha(self) -> torch.Tensor | None:
@@ -101,7 +110,9 @@ class DirichletHead:
         if self.last is None or self.last.shape != mu.shape:
             start, steps = self.alpha_old.expand(mu.shape), _COLD_STEPS
         else:
-            start, steps = self.last, _WARM_STEPS
+            start = self.last
+            steps = _WARM_STEPS if self.calls < _WARM_CALLS else _NEAR_STEPS
+        self.calls += 1
         alpha = dirichlet_mean_to_natural(mu, start, steps)
         self.last = alpha
         d_theta = alpha - self.alpha_old

@@ -18,7 +18,8 @@ from torchrl_trgppo.families.segment import SegmentPoint
 
 __all__ = ["GammaHead", "gamma_shape_from_log_gap"]
 
-_NEWTON_STEPS = 6
+# from Minka's estimate (within 1.5%) Newton's quadratic steps reach float64 round-off in 3
+_NEWTON_STEPS = 4
 
 
 def gamma_shape_from_log_gap(c: torch.Tensor, steps: int = _NEWTON_STEPS) -> torch.Tensor:

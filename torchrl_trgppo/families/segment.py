@@ -87,7 +87,8 @@ class SegmentHead(Protocol):
     ``along(t, one_minus_t)``: the :class:`SegmentPoint` at ``t`` (``[*side, *batch]``;
     ``one_minus_t`` passed apart to keep its digits next to ``t = 1``). A head whose map
     from mean to natural parameters is solved numerically starts from its previous
-    call's solution (the solver's iterates move little once near the root).
+    call's solution (the solver's iterates move little once near the root) and may have
+    a ``restart()``, which the solver calls as a solve begins.
     """
 
     def curvature(self) -> torch.Tensor: ...
@@ -162,6 +163,9 @@ def _solve(heads, f_of, eta, upper, steps: int, end):
     leaves it, or is not finite, bisects it (doubles towards the root while open)."""
     low = torch.full_like(eta, -_MAX_ETA)
     high = torch.full_like(eta, _MAX_ETA)
+    for head in heads:  # a numerical family's map takes its far steps again
+        if hasattr(head, "restart"):
+            head.restart()
     for _ in range(steps):
         t, omt, dt = _t_of_eta(eta, upper, end)
         point = segment_point(heads, t, omt)
@@ -328,7 +332,7 @@ def _needed_kl(heads, advantage, log_low, log_high, steps):
     # the first-order estimate log r ~ curvature t
     eta = _start(target / curvature.clamp_min(1e-300), upper).expand(2, *batch).clone()
     end = lower_end(heads)
-    eta = _solve(heads, f_of, eta, upper, 2 * steps, end)
+    eta = _solve(heads, f_of, eta, upper, steps, end)
     t, omt, _ = _t_of_eta(eta, upper, end)
     point = segment_point(heads, t, omt)
     kl = torch.where(up, point.kl[1], point.kl[0])
