@@ -50,9 +50,7 @@ def policies(n: int, g: torch.Generator):
 
 
 def bounds(dist, action, advantage, delta):
-    return trgppo_log_bounds(
-        dist, action, dist.log_prob(action), delta, 0.2, advantage=advantage
-    )
+    return trgppo_log_bounds(dist, action, dist.log_prob(action), delta, 0.2, advantage=advantage)
 
 
 def timed(fn, *args) -> float:
@@ -75,7 +73,7 @@ def main():
           f"{DIM} coordinates, {repeats} interleaved rounds")  # fmt: skip
     for delta in (0.05, "auto"):
         times = {name: [] for name in batch}
-        for name, (dist, action) in batch.items():  # warm-up
+        for dist, action in batch.values():  # warm-up
             bounds(dist, action, advantage, delta)
         for _ in range(repeats):
             for name, (dist, action) in batch.items():
