@@ -14,6 +14,11 @@ adds time, and the median):
   compiled ``ClipPPOLoss``.
 
     python benchmarks/bench_loss_overhead.py [--rounds 7] [--no-compile]
+    python benchmarks/bench_loss_overhead.py --actor composite --no-compile
+
+``--actor composite``: the same network with two heads, a 6-D ``IndependentNormal`` and a
+``Categorical`` of 4 actions, in one ``CompositeDistribution`` (the joint range of
+``kl2clip.composite_log_bounds``), against ``ClipPPOLoss`` on the same actor.
 
 ``--quick`` (what ``.ci/run`` runs): two rounds of 10 calls, eager only; it checks that
 the script runs, its ratios mean little.
@@ -27,10 +32,11 @@ import time
 
 import torch
 from tensordict import TensorDict
-from tensordict.nn import AddStateIndependentNormalScale, TensorDictModule
+from tensordict.nn import AddStateIndependentNormalScale, CompositeDistribution, TensorDictModule
+from torch import distributions as D
 from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules import IndependentNormal, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 
 from torchrl_trgppo import KLToClip, TRGClipPPOLoss
@@ -40,7 +46,44 @@ OBS, ACT, BATCH, MB = 17, 6, 2048, 64
 UPDATES_PER_BATCH = 10 * BATCH // MB
 
 
-def make_actor_critic():
+HEADS = [("move", "action"), ("tool", "action")]
+HEAD_LOG_PROBS = [("move", "action_log_prob"), ("tool", "action_log_prob")]
+
+
+class _TwoHeads(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.body = nn.Sequential(
+            nn.Linear(OBS, 64), nn.Tanh(), nn.Linear(64, 64), nn.Tanh(), nn.Linear(64, ACT + 4)
+        )
+        self.scale = AddStateIndependentNormalScale(ACT, scale_lb=1e-8)
+
+    def forward(self, obs):
+        out = self.body(obs)
+        loc, scale = self.scale(out[..., :ACT])
+        return loc, scale, out[..., ACT:]
+
+
+def make_composite_actor():
+    net = TensorDictModule(
+        _TwoHeads(),
+        ["observation"],
+        [("params", "move", "loc"), ("params", "move", "scale"), ("params", "tool", "logits")],
+    )
+    return ProbabilisticActor(
+        net,
+        in_keys=["params"],
+        out_keys=HEADS,
+        distribution_class=CompositeDistribution,
+        distribution_kwargs={
+            "distribution_map": {"move": IndependentNormal, "tool": D.Categorical},
+            "name_map": {"move": HEADS[0], "tool": HEADS[1]},
+        },
+        return_log_prob=True,
+    )
+
+
+def make_actor_critic(kind: str = "tanh_normal"):
     torch.manual_seed(0)
     net = nn.Sequential(
         nn.Linear(OBS, 64), nn.Tanh(), nn.Linear(64, 64), nn.Tanh(), nn.Linear(64, ACT),
@@ -53,6 +96,8 @@ def make_actor_critic():
         distribution_kwargs={"low": -torch.ones(ACT), "high": torch.ones(ACT), "tanh_loc": False},
         return_log_prob=True,
     )
+    if kind == "composite":
+        actor = make_composite_actor()
     critic = ValueOperator(
         nn.Sequential(nn.Linear(OBS, 64), nn.Tanh(), nn.Linear(64, 64), nn.Tanh(),
                       nn.Linear(64, 1)),
@@ -86,16 +131,25 @@ def main(argv=None) -> None:
     parser.add_argument("--no-compile", action="store_true")
     parser.add_argument("--statistic", choices=("min", "median"), default="min", help="over rounds")
     parser.add_argument("--quick", action="store_true", help="2 rounds of 10 calls, eager (CI)")
+    parser.add_argument("--actor", choices=("tanh_normal", "composite"), default="tanh_normal")
     args = parser.parse_args(argv)
     if args.quick:
         args.rounds, args.calls, args.no_compile = 2, 10, True
     torch.set_num_threads(1)
-    actor, critic = make_actor_critic()
+    actor, critic = make_actor_critic(args.actor)
     batch = make_batch(actor)
     common = {"entropy_coeff": 0.0, "critic_coeff": 1.0, "loss_critic_type": "l2"}
-    ppo = ClipPPOLoss(actor, critic, clip_epsilon=0.2, **common)
-    trg = TRGClipPPOLoss(actor, critic, clip_epsilon=0.2, **common)
-    trg_stats = TRGClipPPOLoss(actor, critic, clip_epsilon=0.2, log_statistics=True, **common)
+
+    def keyed(loss):
+        if args.actor == "composite":
+            loss.set_keys(action=HEADS, sample_log_prob=HEAD_LOG_PROBS)
+        return loss
+
+    ppo = keyed(ClipPPOLoss(actor, critic, clip_epsilon=0.2, **common))
+    trg = keyed(TRGClipPPOLoss(actor, critic, clip_epsilon=0.2, **common))
+    trg_stats = keyed(
+        TRGClipPPOLoss(actor, critic, clip_epsilon=0.2, log_statistics=True, **common)
+    )
     kl_to_clip = KLToClip(actor, clip_epsilon=0.2)
     with_bounds = kl_to_clip(batch.clone())
     keys = [*trg.in_keys, "advantage", "value_target"]
@@ -121,8 +175,8 @@ def main(argv=None) -> None:
     }
     if not args.no_compile:
         inductor_cache_per_capability()  # the app's cache folder for this CPU capability
-        ppo_c = ClipPPOLoss(actor, critic, clip_epsilon=0.2, **common)
-        trg_c = TRGClipPPOLoss(actor, critic, clip_epsilon=0.2, validate=False, **common)
+        ppo_c = keyed(ClipPPOLoss(actor, critic, clip_epsilon=0.2, **common))
+        trg_c = keyed(TRGClipPPOLoss(actor, critic, clip_epsilon=0.2, validate=False, **common))
         cases["ClipPPOLoss, compiled"] = (torch.compile(ppo_c, fullgraph=True), plain)
         cases["TRGClipPPOLoss, compiled"] = (torch.compile(trg_c, fullgraph=True), plain)
         cases["TRGClipPPOLoss + KLToClip, compiled"] = (
@@ -141,14 +195,17 @@ def main(argv=None) -> None:
     med = {name: pick(t) for name, t in times.items()}
     kl = pick(kl_cost)
     print(
-        f"one thread, {MB}-sample minibatches, forward + backward, {args.statistic} of "
-        f"{args.rounds} rounds"
+        f"{args.actor} actor, one thread, {MB}-sample minibatches, forward + backward, "
+        f"{args.statistic} of {args.rounds} rounds"
     )
     print(f"KLToClip, one call per {BATCH}-sample batch: {kl * UPDATES_PER_BATCH * 1e3:.2f} ms")
+    goals = ("<= 1.25 (target 1.10)", "<= 1.05")
+    if args.actor == "composite":
+        goals = ("<= 1.5", "<= 1.10")
     rows = [
         ("ClipPPOLoss", "ClipPPOLoss", 0.0, "1.00"),
-        ("TRGClipPPOLoss (no KLToClip)", "TRGClipPPOLoss", 0.0, "<= 1.25 (target 1.10)"),
-        ("TRGClipPPOLoss + KLToClip", "TRGClipPPOLoss + KLToClip", kl, "<= 1.05"),
+        ("TRGClipPPOLoss (no KLToClip)", "TRGClipPPOLoss", 0.0, goals[0]),
+        ("TRGClipPPOLoss + KLToClip", "TRGClipPPOLoss + KLToClip", kl, goals[1]),
         ("TRGClipPPOLoss, log_statistics=True", "TRGClipPPOLoss, statistics", 0.0, ""),
         ("TRGClipPPOLoss + KLToClip, log_statistics=True",
          "TRGClipPPOLoss + KLToClip, statistics", kl, ""),

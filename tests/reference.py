@@ -129,7 +129,6 @@ def composite_bounds_slsqp(
     heads (old probabilities ``probs[h]``, new logits, the action ``taken[h]``); the
     joint log ratio maximised/minimised subject to the summed KL <= delta. No family,
     no multiplier: the problem as the issue states it."""
-    rng = np.random.default_rng(seed)
     d = z.shape[0]
     sizes = [len(p) for p in probs]
     old_logits = [np.log(np.asarray(p, dtype=np.float64)) for p in probs]
@@ -157,23 +156,10 @@ def composite_bounds_slsqp(
         return total
 
     x_old = np.concatenate([np.zeros(2 * d), *old_logits])
-    out = []
-    for sign in (-1.0, 1.0):
-        best = None
-        for k in range(restarts):
-            x0 = x_old if k == 0 else x_old + rng.normal(0, 0.05, x_old.shape)
-            res = optimize.minimize(
-                lambda x, sign=sign: -sign * log_r(x),
-                x0,
-                method="SLSQP",
-                constraints=[{"type": "ineq", "fun": lambda x: delta - kl(x)}],
-                options={"ftol": 1e-14, "maxiter": 2000},
-            )
-            val = log_r(res.x)
-            if kl(res.x) <= delta * (1 + 1e-6) and (best is None or sign * val > sign * best):
-                best = val
-        out.append(best)
-    return out[0], out[1]
+    return bounds_slsqp(
+        log_r, kl, x_old, delta, restarts, seed, noise=0.05, ftol=1e-14, maxiter=2000,
+        slack=1e-6,
+    )  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------
@@ -220,25 +206,28 @@ def gamma_kl(k: float, b: float, k2: float, b2: float) -> float:
     )  # fmt: skip
 
 
-def bounds_slsqp(log_ratio, kl, x_old: np.ndarray, delta: float, restarts: int = 6, seed: int = 0):
-    """(log l, log u): ``log_ratio(x)`` minimised and maximised by SLSQP over the log
-    parameters ``x`` subject to ``kl(x) <= delta``, best feasible of ``restarts``
-    starts around ``x_old``."""
+def bounds_slsqp(
+    log_ratio, kl, x_old: np.ndarray, delta: float, restarts: int = 6, seed: int = 0,
+    noise: float = 0.1, ftol: float = 1e-15, maxiter: int = 3000, slack: float = 1e-7,
+):  # fmt: skip
+    """(log l, log u): ``log_ratio(x)`` minimised and maximised by SLSQP over the
+    parameters ``x`` subject to ``kl(x) <= delta`` (up to a relative ``slack``), best
+    feasible of ``restarts`` starts: ``x_old``, then ``x_old`` plus N(0, noise)."""
     rng = np.random.default_rng(seed)
     out = []
     for sign in (-1.0, 1.0):
         best = None
         for k in range(restarts):
-            x0 = x_old if k == 0 else x_old + rng.normal(0, 0.1, x_old.shape)
+            x0 = x_old if k == 0 else x_old + rng.normal(0, noise, x_old.shape)
             res = optimize.minimize(
                 lambda x, sign=sign: -sign * log_ratio(x),
                 x0,
                 method="SLSQP",
                 constraints=[{"type": "ineq", "fun": lambda x: delta - kl(x)}],
-                options={"ftol": 1e-15, "maxiter": 3000},
+                options={"ftol": ftol, "maxiter": maxiter},
             )
             val = log_ratio(res.x)
-            if kl(res.x) <= delta * (1 + 1e-7) and (best is None or sign * val > sign * best):
+            if kl(res.x) <= delta * (1 + slack) and (best is None or sign * val > sign * best):
                 best = val
         out.append(best)
     return out[0], out[1]

@@ -438,7 +438,7 @@ def test_a_composite_of_beta_gaussian_and_categorical_heads():
     torch.testing.assert_close(out["clip_log_low"], lo.float())
 
 
-@pytest.mark.parametrize("delta", [0.01, 1.0])
+@pytest.mark.parametrize("delta", [pytest.param(0.01, marks=pytest.mark.slow), 1.0])
 def test_the_fixed_steps_reach_the_converged_range(delta):
     """The default steps against 150: six-coordinate Betas and Gammas of random
     concentrations, both sides (the steps' table in families/segment.py)."""

@@ -229,12 +229,12 @@ def segment_log_bounds(
     Example:
         >>> import torch
         >>> from torchrl_trgppo.families import BetaHead
-        >>> head = BetaHead(torch.tensor([2.0], dtype=torch.float64),
-        ...                 torch.tensor([3.0], dtype=torch.float64),
-        ...                 torch.tensor([0.7], dtype=torch.float64))
+        >>> def one(x):  # one sample of one coordinate: [B, n] = [1, 1]
+        ...     return torch.tensor([[x]], dtype=torch.float64)
+        >>> head = BetaHead(one(2.0), one(3.0), one(0.7))  # Beta(2, 3) at 0.7
         >>> log_low, log_high = segment_log_bounds([head], 0.05)
         >>> [round(float(x), 4) for x in (log_low.exp()[0], log_high.exp()[0])]
-        [0.6095, 1.6734]
+        [0.5608, 1.4736]
     """
     heads = list(heads)
     if not heads:
