@@ -574,3 +574,20 @@ def test_one_categorical_head_composite_is_the_categorical_actor():
         want = want(td.clone())
         for key in ("clip_log_low", "clip_log_high"):
             assert torch.equal(got[key], want[key])
+
+
+@pytest.mark.slow
+@pytest.mark.compile
+def test_a_composite_loss_compiles_with_fullgraph():
+    """torch.compile(fullgraph=True) of the loss on a Gaussian + categorical composite:
+    no graph break, and the eager loss's values (inductor once rounded 1 / a_max apart
+    from the lower end it chose, and 1 - r fell below 0: NaN lower bounds)."""
+    actor = mixed_actor(cont=IndependentNormal)
+    td = collected(actor)
+    kw = dict(delta=0.05, clip_epsilon=0.2, validate=False, entropy_bonus=False,
+              log_statistics=True)  # fmt: skip
+    eager = _loss(actor, **kw)
+    compiled = torch.compile(_loss(actor, **kw), fullgraph=True)
+    a, b = eager(td.clone()), compiled(td.clone())
+    for key in ("loss_objective", "loss_critic", "clip_upper_mean", "clip_lower_mean"):
+        torch.testing.assert_close(b[key], a[key], rtol=1e-5, atol=1e-6)
