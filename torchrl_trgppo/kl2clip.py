@@ -981,10 +981,11 @@ class _JointFamily:
             # 1 - r, exactly 0 for the head whose pole is the end
             a_max = a.amax(-1, keepdim=True)
             at_pole = (a == a_max) & (self.ends == a_max.reciprocal())
-            # clamped too: compiled, inductor may round 1 / a_max apart from the end it
-            # chose, so that the exact test above misses the pole's head and 1 - r is one
-            # rounding below 0 (whose log was NaN: 4 of 64 lower bounds in a compiled
-            # composite); eager the clamp changes nothing
+            # clamped too: compiled, 4 of 64 lower bounds of a composite were NaN without
+            # the clamp and are the eager ones with it; the likely cause is inductor
+            # rounding 1 / a_max apart from the end it chose, so that the exact test above
+            # misses the pole's head and 1 - r is one rounding below 0. Eager the clamp
+            # changes nothing
             one_m_r = (c.one - self.r).clamp_min(0.0)
             self.one_m_r = torch.where(at_pole, torch.zeros_like(self.r), one_m_r)
 
