@@ -453,3 +453,13 @@ def test_the_fixed_steps_reach_the_converged_range(delta):
         converged = segment_log_bounds([make()], delta, steps=150)
         for u, v in zip(ours, converged):
             torch.testing.assert_close(u, v, rtol=1e-10, atol=1e-12)
+
+
+def test_auto_delta_refuses_a_broken_advantage_by_name():
+    dist = D.Independent(D.Beta(torch.full((4, 2), 2.0), torch.full((4, 2), 3.0)), 1)
+    action = torch.full((4, 2), 0.4)
+    advantage = torch.tensor([[1.0], [math.nan], [-1.0], [0.5]])
+    with pytest.raises(ValueError, match="advantage holds NaN"):
+        trgppo_log_bounds(dist, action, dist.log_prob(action), "auto", 0.2, advantage=advantage)
+    with pytest.raises(KeyError, match="needs the advantage"):
+        trgppo_log_bounds(dist, action, dist.log_prob(action), "auto", 0.2)

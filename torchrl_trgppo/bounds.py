@@ -641,9 +641,9 @@ def trgppo_log_bounds(
         ``(log_low, log_high)`` of shape ``B``.
     """
     clip_epsilon = host_epsilon(clip_epsilon)
-    if validate and isinstance(delta, str) and needs_advantage(dist):
+    if validate and isinstance(delta, str) and is_discrete(dist):
         check_advantage(advantage)
-    if is_segment_family(dist) or is_multi_binary(dist):
+    if is_segment_family(dist) or is_multi_binary(dist):  # checks its advantage itself
         if validate:
             _check_support("the policy", dist, action)
         return segment_trgppo_log_bounds(

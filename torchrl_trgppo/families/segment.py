@@ -159,8 +159,9 @@ def _bisect(low, high, upper, end):
 def _solve(heads, f_of, eta, upper, steps: int, end):
     """Roots of the increasing ``f_of(point, t, 1 - t) -> (f, df/dt)`` in ``eta`` by safeguarded
     Newton steps: a bracket of the largest ``eta`` seen with ``f < 0`` and the smallest
-    with ``f > 0`` (outside the domain or not finite counts as ``f > 0``); a step that
-    leaves it, or is not finite, bisects it (doubles towards the root while open)."""
+    with ``f > 0`` (outside the domain or not finite counts as ``f > 0``), from
+    ``[-_MAX_ETA, _MAX_ETA]``; a step that leaves it, or is not finite, bisects it
+    (:func:`_bisect`)."""
     low = torch.full_like(eta, -_MAX_ETA)
     high = torch.full_like(eta, _MAX_ETA)
     for head in heads:  # a numerical family's map takes its far steps again
