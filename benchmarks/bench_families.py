@@ -4,9 +4,9 @@ Times, in one process and interleaved, the bounds of one collected batch as ``KL
 computes them (``trgppo_log_bounds`` on the stored old policy, float32 data, the
 validation on, delta fixed at 0.05 and ``"auto"``) for six-coordinate policies:
 TanhNormal (the exact Gaussian solver, the baseline), Categorical of 6 actions,
-multi-binary ``Independent(Bernoulli)``, ``Independent(Beta)``, ``Independent(Gamma)``
-and a Dirichlet of 6; then prints each one's microseconds per sample and its ratio to
-the TanhNormal's, median of the rounds.
+multi-binary ``Independent(Bernoulli)``, ``Independent(Beta)``, ``Independent(Gamma)``,
+a Dirichlet of 6 and TorchRL's ``TruncatedNormal`` on ``[-1, 1]``; then prints each one's
+microseconds per sample and its ratio to the TanhNormal's, median of the rounds.
 
 Run: ``python benchmarks/bench_families.py [--batch 2048] [--repeats 3]``; ``--quick``
 (128 samples, one round) is what ``.ci/run`` runs.
@@ -20,7 +20,7 @@ import time
 
 import torch
 from torch import distributions as D
-from torchrl.modules import TanhNormal
+from torchrl.modules import TanhNormal, TruncatedNormal
 
 from torchrl_trgppo.bounds import trgppo_log_bounds
 
@@ -43,6 +43,7 @@ def policies(n: int, g: torch.Generator):
         "Independent(Beta)": D.Independent(D.Beta(pos(n, DIM), pos(n, DIM)), 1),
         "Independent(Gamma)": D.Independent(D.Gamma(pos(n, DIM), pos(n, DIM)), 1),
         "Dirichlet": D.Dirichlet(pos(n, DIM)),
+        "TruncatedNormal": TruncatedNormal(torch.randn(n, DIM, generator=g), pos(n, DIM) * 0.5),
     }
     torch.manual_seed(int(torch.randint(0, 2**31, (1,), generator=g)))
     with torch.no_grad():

@@ -7,6 +7,7 @@ Bernoulli KL written directly, and the Gaussian bounds by SLSQP over the new pol
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -209,21 +210,24 @@ def gamma_kl(k: float, b: float, k2: float, b2: float) -> float:
 def bounds_slsqp(
     log_ratio, kl, x_old: np.ndarray, delta: float, restarts: int = 6, seed: int = 0,
     noise: float = 0.1, ftol: float = 1e-15, maxiter: int = 3000, slack: float = 1e-7,
+    bounds=None, starts=(),
 ):  # fmt: skip
     """(log l, log u): ``log_ratio(x)`` minimised and maximised by SLSQP over the
     parameters ``x`` subject to ``kl(x) <= delta`` (up to a relative ``slack``), best
-    feasible of ``restarts`` starts: ``x_old``, then ``x_old`` plus N(0, noise)."""
+    feasible of ``restarts`` starts: ``x_old``, then ``x_old`` plus N(0, noise), then each
+    of ``starts``."""
     rng = np.random.default_rng(seed)
     out = []
     for sign in (-1.0, 1.0):
         best = None
-        for k in range(restarts):
-            x0 = x_old if k == 0 else x_old + rng.normal(0, noise, x_old.shape)
+        firsts = [x_old + (rng.normal(0, noise, x_old.shape) if k else 0) for k in range(restarts)]
+        for x0 in [*firsts, *(np.asarray(s, dtype=float) for s in starts)]:
             res = optimize.minimize(
                 lambda x, sign=sign: -sign * log_ratio(x),
                 x0,
                 method="SLSQP",
                 constraints=[{"type": "ineq", "fun": lambda x: delta - kl(x)}],
+                bounds=bounds,
                 options={"ftol": ftol, "maxiter": maxiter},
             )
             val = log_ratio(res.x)
@@ -251,3 +255,72 @@ def gamma_bounds_slsqp(k: float, b: float, x: float, delta: float, **kw):
         lambda p: gamma_kl(k, b, *np.exp(np.clip(p, -700, 700))),
         np.log([k, b]), delta, **kw,
     )  # fmt: skip
+
+
+def truncated_normal_bounds_slsqp(loc, scale, low, high, x, delta, **kw):
+    """A truncated normal on ``[low, high]`` over ``(theta_1, log(-2 theta_2))`` of the
+    standardised ``u = (x - c) / w`` (``c``, ``w`` the old policy's mean and standard
+    deviation by ``scipy.stats.truncnorm``: with the support far in a tail the policy is
+    much narrower than ``scale``), ``theta_2`` bounded away from 0 only by
+    ``log(-2 theta_2) >= -60`` (the class's closure); log-partition and KL integrated by
+    ``scipy.integrate.quad``."""
+    import warnings
+
+    from scipy import integrate, stats
+
+    old_tn = stats.truncnorm((low - loc) / scale, (high - loc) / scale, loc=loc, scale=scale)
+    c, w = float(old_tn.mean()), float(old_tn.std())
+    a, b = (low - c) / w, (high - c) / w
+    u_a = (x - c) / w
+
+    def exponent(p, u):
+        return p[0] * u - 0.5 * math.exp(p[1]) * u * u
+
+    def breaks(p):
+        # the peak and points at 1, 4, 16 and 64 of the density's widths from it: quad
+        # then sees a narrow peak wherever it stands
+        t2 = 0.5 * math.exp(p[1])
+        zc = min(max(p[0] / (2 * t2), a), b)
+        width = 1.0 / max(abs(p[0] - 2 * t2 * zc), math.sqrt(2 * t2))
+        pts = [zc + s * k * width for k in (0, 1, 4, 16, 64) for s in (-1, 1)]
+        return zc, sorted({min(max(z, a), b) for z in pts} - {a, b})
+
+    def integral(f, p):
+        _, pts = breaks(p)
+        edges = [a, *pts, b]
+        return sum(
+            integrate.quad(f, lo, hi, epsabs=0, epsrel=1e-13, limit=200)[0]
+            for lo, hi in itertools.pairwise(edges)
+        )
+
+    def log_partition(p):
+        zc, _ = breaks(p)
+        top = exponent(p, zc)
+        return top + math.log(integral(lambda u: math.exp(exponent(p, u) - top), p))
+
+    # the old policy: exp(-(c + w u - loc)^2 / (2 scale^2)) up to a constant
+    old = np.array([-w * (c - loc) / scale**2, math.log(w * w / scale**2)])
+    a_old = log_partition(old)
+
+    def log_density(p, u):
+        return exponent(p, u) - log_partition(p)
+
+    def kl(p):
+        a_new = log_partition(p)
+        return integral(
+            lambda u: (
+                math.exp(exponent(old, u) - a_old)
+                * (exponent(old, u) - a_old - exponent(p, u) + a_new)
+            ),
+            old,
+        )
+
+    base = log_density(old, u_a)
+    kw.setdefault("bounds", [(-1e3, 1e3), (-60.0, 20.0)])
+    # starts at the class's edge too, where the optimum lies when the segment leaves the
+    # class and SLSQP creeps towards it from inside
+    kw.setdefault("starts", [(old[0], -60.0), (old[0] + 1.0, -60.0), (old[0] - 1.0, -60.0)])
+    with warnings.catch_warnings():
+        # quad's warnings at the far parameters SLSQP tries on its way
+        warnings.simplefilter("ignore", integrate.IntegrationWarning)
+        return bounds_slsqp(lambda p: log_density(p, u_a) - base, kl, old, delta, **kw)

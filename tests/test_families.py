@@ -1,6 +1,7 @@
-"""TRGPPO's range along the segment (issue 36): Beta, Dirichlet, Gamma and multi-binary
-policies, and composites mixing them with Gaussian and categorical heads, against SLSQP
-over each family's own parameters (tests/reference.py), and through the loss."""
+"""TRGPPO's range along the segment (issue 36): Beta, Dirichlet, Gamma, multi-binary and
+TorchRL's truncated normal policies, and composites mixing them with Gaussian and
+categorical heads, against SLSQP over each family's own parameters (tests/reference.py),
+and through the loss."""
 
 from __future__ import annotations
 
@@ -12,17 +13,19 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import CompositeDistribution, TensorDictModule
 from torch import distributions as D
-from torchrl.modules import ProbabilisticActor, ValueOperator
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import ProbabilisticActor, TruncatedNormal, ValueOperator
 
 from tests import reference as ref
 from torchrl_trgppo import KLToClip, TRGClipPPOLoss
-from torchrl_trgppo.bounds import trgppo_log_bounds
+from torchrl_trgppo.bounds import policy_kl, trgppo_log_bounds
 from torchrl_trgppo.families import (
     BetaHead,
     CategoricalHead,
     DirichletHead,
     GammaHead,
     GaussianHead,
+    TruncatedNormalHead,
     segment_delta_from_epsilon,
     segment_log_bounds,
     segment_needed_kl,
@@ -198,6 +201,102 @@ def test_bernoulli_logits_of_thirty():
     assert float(hi) > 20
 
 
+# (loc, scale, low, high, x, delta) of TorchRL's TruncatedNormal
+TRUNCATED_NORMAL_CASES = [
+    (0.0, 0.3, -1.0, 1.0, 0.2, 0.05),  # the support holds nearly all the normal's mass
+    (1.61, 0.0196, -1.0, 1.0, 1.0, 0.01),  # the support 31 scales away, the action at its edge
+    (0.0, 50.0, -1.0, 1.0, 0.3, 0.05),  # nearly uniform: the upper bound at the class's edge
+    pytest.param(0.0, 1.0, -1.0, 1.0, 0.9, 0.05, marks=pytest.mark.slow),
+    pytest.param(0.5, 2.0, -1.0, 1.0, -0.9, 0.1, marks=pytest.mark.slow),
+    pytest.param(2.0, 0.5, -1.0, 1.0, 0.95, 0.05, marks=pytest.mark.slow),  # mean outside
+    pytest.param(0.0, 0.05, -1.0, 1.0, 0.1, 0.02, marks=pytest.mark.slow),
+    pytest.param(-3.0, 1.0, -1.0, 1.0, -0.99, 0.5, marks=pytest.mark.slow),
+    pytest.param(-2.59, 0.08, -1.0, 1.0, -1.0, 0.01, marks=pytest.mark.slow),
+    pytest.param(0.0, 1.0, -1.0, 1.0, -1.0, 0.05, marks=pytest.mark.slow),
+]
+
+
+@pytest.mark.parametrize("loc, scale, low, high, x, delta", TRUNCATED_NORMAL_CASES)
+def test_truncated_normal_matches_slsqp(loc, scale, low, high, x, delta):
+    head = TruncatedNormalHead(*(t64(v)[None] for v in (loc, scale, low, high, x)))
+    ours = segment_log_bounds([head], delta)
+    # a tight slack: SLSQP's KL overshoot would otherwise buy it 1e-8 of log-ratio
+    theirs = ref.truncated_normal_bounds_slsqp(loc, scale, low, high, x, delta, slack=1e-10)
+    assert_bounds(ours, theirs)
+
+
+def test_truncated_normal_kl_is_scipys():
+    from scipy import integrate, stats
+
+    cases = [((0.0, 1.0), (0.3, 0.7)), ((1.61, 0.0196), (1.5, 0.03)), ((2.0, 0.5), (0.0, 5.0))]
+    for (loc0, s0), (loc1, s1) in cases:
+        p = stats.truncnorm((-1 - loc0) / s0, (1 - loc0) / s0, loc=loc0, scale=s0)
+        q = stats.truncnorm((-1 - loc1) / s1, (1 - loc1) / s1, loc=loc1, scale=s1)
+        want = integrate.quad(
+            lambda x, p=p, q=q: p.pdf(x) * (p.logpdf(x) - q.logpdf(x)), -1, 1,
+            points=[1.0 - 40 * s0, 1.0 - s0], epsabs=0, epsrel=1e-12, limit=200,
+        )[0]  # fmt: skip
+        old = TruncatedNormal(t64(loc0, loc0), t64(s0, s0))
+        new = TruncatedNormal(t64(loc1, loc1), t64(s1, s1))
+        got = policy_kl(old, new)  # an Independent of two: the sum
+        assert got.shape == () and close(float(got), 2 * want, 1e-9), (float(got), 2 * want)
+
+
+def test_truncated_normal_through_the_bounds_float32_batches_and_errors():
+    g = torch.Generator().manual_seed(0)
+    loc, scale = torch.randn(5, 2, generator=g) * 2, torch.rand(5, 2, generator=g) + 0.05
+    dist = TruncatedNormal(loc, scale, low=-0.5, high=2.0)
+    action = dist.sample()
+    lo32, hi32 = trgppo_log_bounds(dist, action, dist.log_prob(action), 0.05, 0.2, truncate=False)
+    assert lo32.dtype == torch.float32 and lo32.shape == (5,)
+    d64 = TruncatedNormal(loc.double(), scale.double(), low=-0.5, high=2.0)
+    a64 = action.double()
+    lo64, hi64 = trgppo_log_bounds(d64, a64, d64.log_prob(a64), 0.05, 0.2, truncate=False)
+    torch.testing.assert_close(hi32, hi64.float())
+    torch.testing.assert_close(lo32, lo64.float())
+    # the joint range of the two coordinates is the segment's over both heads' parts
+    base = d64.base_dist
+    head = TruncatedNormalHead(
+        base.loc, base.scale, torch.full_like(a64, -0.5), torch.full_like(a64, 2.0), a64
+    )
+    lo, hi = segment_log_bounds([head], 0.05)
+    torch.testing.assert_close(hi64, hi, rtol=0, atol=0)
+    torch.testing.assert_close(lo64, lo, rtol=0, atol=0)
+    for n in (0, 1):
+        d = TruncatedNormal(torch.zeros(n, 2), torch.ones(n, 2))
+        a = torch.zeros(n, 2)
+        # torch's Independent.log_prob cannot reshape an empty batch: zeros stand in
+        assert trgppo_log_bounds(d, a, torch.zeros(n), 0.05, 0.2)[1].shape == (n,)
+    with pytest.raises(ValueError, match=r"TruncatedNormal.*outside its support"):
+        trgppo_log_bounds(dist, action + 10.0, dist.log_prob(action), 0.05, 0.2)
+
+
+def test_truncated_normal_auto_delta_and_a_gaussian_head():
+    g = torch.Generator().manual_seed(2)
+    n = 200
+    loc = torch.randn(n, 2, generator=g, dtype=F64) * 1.5
+    scale = torch.exp(torch.randn(n, 2, generator=g, dtype=F64)) * 0.5
+    low, high = -torch.ones_like(loc), torch.ones_like(loc)
+    torch.manual_seed(2)
+    x = TruncatedNormal(loc, scale).sample().clamp(-1, 1)
+    z = torch.randn(n, 1, generator=g, dtype=F64)
+    adv = torch.randn(n, generator=g, dtype=F64)
+
+    def heads():
+        return [GaussianHead(z), TruncatedNormalHead(loc, scale, low, high, x)]
+
+    log_low, log_high = math.log1p(-0.2), math.log1p(0.2)
+    delta = segment_delta_from_epsilon(heads(), adv, log_low, log_high)
+    lo, hi = segment_log_bounds(heads(), delta)
+    assert (hi[adv > 0] >= log_high - 1e-9).all()
+    assert (lo[adv < 0] <= log_low + 1e-9).all()
+    # and the fixed steps reach the converged range
+    for u, v in zip(
+        segment_log_bounds(heads(), 0.05), segment_log_bounds(heads(), 0.05, steps=150)
+    ):
+        torch.testing.assert_close(u, v, rtol=1e-10, atol=1e-12)
+
+
 @pytest.mark.parametrize("delta", [0.001, 0.02, 0.2, 1.0])
 def test_the_range_grows_with_delta_and_the_kl_at_the_bounds_is_delta(delta):
     g = torch.Generator().manual_seed(1)
@@ -331,6 +430,7 @@ ACTORS = {
     "gamma": (independent_gamma, ["concentration", "rate"]),
     "dirichlet": (D.Dirichlet, ["concentration"]),
     "multi_binary": (multi_binary, ["logits"]),
+    "truncated_normal": (TruncatedNormal, ["loc", "scale"]),
 }
 
 
@@ -345,7 +445,9 @@ def _actor(kind: str):
 
 def _batch(actor, n=32, seed=0):
     torch.manual_seed(seed)
-    with torch.no_grad():
+    # sampled, as a collector does (TorchRL's TruncatedNormal's mean, the deterministic
+    # action, leaves its support where the support lies far in a tail)
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
         td = actor(TensorDict(observation=torch.randn(n, 3), batch_size=[n]))
     td["advantage"] = torch.randn(n, 1)
     td["value_target"] = torch.randn(n, 1)
@@ -359,6 +461,7 @@ def _batch(actor, n=32, seed=0):
     [
         "beta",
         "multi_binary",
+        "truncated_normal",
         pytest.param("gamma", marks=pytest.mark.slow),
         pytest.param("dirichlet", marks=pytest.mark.slow),
     ],

@@ -35,6 +35,9 @@ from tensordict.nn import (
 from tensordict.utils import NestedKey
 from torch import distributions as D
 from torchrl.modules.distributions import IndependentNormal, TanhNormal
+from torchrl.modules.distributions.truncated_normal import (
+    TruncatedNormal as TruncatedNormalBase,
+)
 
 from torchrl_trgppo.families import (
     BetaHead,
@@ -42,8 +45,10 @@ from torchrl_trgppo.families import (
     DirichletHead,
     GammaHead,
     GaussianHead,
+    TruncatedNormalHead,
     segment_log_bounds,
     segment_needed_kl,
+    truncated_normal_kl,
 )
 from torchrl_trgppo.kl2clip import (
     DELTA_SIDES,
@@ -104,8 +109,9 @@ __all__ = [
 ]
 
 _DISCRETE = (D.Categorical, D.OneHotCategorical, D.Bernoulli)
-# the families solved along the segment by torchrl_trgppo.families (Newton maps)
-_SEGMENT_FAMILIES = (D.Beta, D.Dirichlet, D.Gamma)
+# the families solved along the segment by torchrl_trgppo.families (Newton maps);
+# TorchRL's TruncatedNormal is an Independent of TruncatedNormalBase
+_SEGMENT_FAMILIES = (D.Beta, D.Dirichlet, D.Gamma, TruncatedNormalBase)
 _FAMILIES_DOC = "docs/math.rst, 'Adding a family'"
 
 
@@ -138,8 +144,9 @@ def is_multi_binary(dist: D.Distribution) -> bool:
 
 def is_segment_family(dist: D.Distribution) -> bool:
     """Whether ``dist`` (or the base below its ``Independent`` and
-    ``TransformedDistribution`` wrappers, :func:`unwrap`) is a ``Beta``, ``Dirichlet`` or
-    ``Gamma``, whose range :mod:`torchrl_trgppo.families` solves along the segment."""
+    ``TransformedDistribution`` wrappers, :func:`unwrap`) is a ``Beta``, ``Dirichlet``,
+    ``Gamma`` or TorchRL's ``TruncatedNormal``, whose range :mod:`torchrl_trgppo.families`
+    solves along the segment."""
     return isinstance(unwrap(dist), _SEGMENT_FAMILIES)
 
 
@@ -147,15 +154,17 @@ def _no_family(name: str, dist: D.Distribution) -> NotImplementedError:
     return NotImplementedError(
         f"TRGPPO has no clipping range for {name} of class {type(dist).__name__}: it "
         f"solves Normal, IndependentNormal, TanhNormal, Categorical, OneHotCategorical "
-        f"(masked, ordinal), Bernoulli, Independent(Bernoulli), Beta, Dirichlet and Gamma "
-        f"policies and composites of them ({_FAMILIES_DOC}, says how to add an "
-        f"exponential family). Use ClipPPOLoss for this policy, or one of those classes."
+        f"(masked, ordinal), Bernoulli, Independent(Bernoulli), Beta, Dirichlet, Gamma and "
+        f"TorchRL's TruncatedNormal policies and composites of them ({_FAMILIES_DOC}, "
+        f"says how to add an exponential family). Use ClipPPOLoss for this policy, or one "
+        f"of those classes."
     )
 
 
 def segment_head(dist: D.Distribution, action: torch.Tensor, batch_shape: torch.Size):
-    """The :mod:`torchrl_trgppo.families` head of a ``Beta``, ``Dirichlet`` or ``Gamma``
-    (or an ``Independent`` of one) at the taken ``action``, in float64, its coordinates
+    """The :mod:`torchrl_trgppo.families` head of a ``Beta``, ``Dirichlet``, ``Gamma`` or
+    TorchRL's ``TruncatedNormal`` (or an ``Independent`` of one) at the taken ``action``,
+    in float64, its coordinates
     flattened beyond ``batch_shape`` (each a further independent coordinate of the joint
     policy, as a composite's extra dimensions are)."""
     dtype = action.dtype if action.is_floating_point() else torch.float64
@@ -163,7 +172,9 @@ def segment_head(dist: D.Distribution, action: torch.Tensor, batch_shape: torch.
 
     def flat(x, event: int = 0):
         x = x.to(torch.float64)
-        return x.reshape(*batch_shape, -1, *x.shape[x.ndim - event :])
+        # the coordinates' count spelled out: -1 is ambiguous in an empty batch
+        coords = math.prod(x.shape[len(batch_shape) : x.ndim - event])
+        return x.reshape(*batch_shape, coords, *x.shape[x.ndim - event :])
 
     if isinstance(base, D.Beta):
         c1, c0, x = torch.broadcast_tensors(base.concentration1, base.concentration0, action)
@@ -171,6 +182,10 @@ def segment_head(dist: D.Distribution, action: torch.Tensor, batch_shape: torch.
     if isinstance(base, D.Gamma):
         k, b, x = torch.broadcast_tensors(base.concentration, base.rate, action)
         return GammaHead(flat(k), flat(b), flat(x), dtype)
+    if isinstance(base, TruncatedNormalBase):
+        # the support is _non_std_a/_non_std_b (base.support is the standardised one)
+        parts = (base.loc, base.scale, base._non_std_a, base._non_std_b, action)
+        return TruncatedNormalHead(*(flat(p) for p in torch.broadcast_tensors(*parts)))
     alpha, x = torch.broadcast_tensors(base.concentration, action)
     log_x = torch.log(flat(x, 1).clamp_min(torch.finfo(dtype).tiny))
     return DirichletHead(flat(alpha, 1), log_x)
@@ -182,6 +197,9 @@ def _check_support(name: str, dist: D.Distribution, action: torch.Tensor) -> Non
     if action.device.type == "meta":
         return
     base, action = unwrap(dist, action)
+    if isinstance(base, TruncatedNormalBase):
+        _check_truncated_normal(name, base, action)
+        return
     params = [getattr(base, k) for k in ("concentration", "concentration0", "concentration1",
                                          "rate") if hasattr(base, k)]  # fmt: skip
     ok = bool(base.support.check(action).all()) and all(
@@ -192,6 +210,18 @@ def _check_support(name: str, dist: D.Distribution, action: torch.Tensor) -> Non
             f"the stored action or parameters of {name} ({type(base).__name__}) are not "
             f"valid: an action outside the support {base.support}, or a concentration or "
             f"rate that is not positive and finite."
+        )
+
+
+def _check_truncated_normal(name: str, base: TruncatedNormalBase, action: torch.Tensor):
+    low, high = base._non_std_a, base._non_std_b
+    finite = torch.isfinite(base.loc) & torch.isfinite(base.scale) & (base.scale > 0)
+    ok = bool(finite.all()) and bool(((action >= low) & (action <= high)).all())
+    if not ok:
+        raise ValueError(
+            f"the stored action or parameters of {name} (TruncatedNormal) are not valid: "
+            f"an action outside its support [low, high], or a loc or scale that is not "
+            f"finite (scale positive)."
         )
 
 
@@ -727,9 +757,9 @@ def segment_trgppo_log_bounds(
     if isinstance(delta, str):
         if advantage is None:
             raise KeyError(
-                "delta='auto' for a Beta, Dirichlet, Gamma or multi-binary policy uses the "
-                "per-batch rule, which needs the advantage: run the value estimator (GAE) "
-                "first, or set a numeric delta."
+                "delta='auto' for a Beta, Dirichlet, Gamma, TruncatedNormal or multi-binary "
+                "policy uses the per-batch rule, which needs the advantage: run the value "
+                "estimator (GAE) first, or set a numeric delta."
             )
         if validate:
             check_advantage(advantage)
@@ -1030,7 +1060,8 @@ def composite_trgppo_log_bounds(
         if method != "exact":
             raise ValueError(
                 f"method={method!r} has no joint bounds for a composite policy with Beta, "
-                f"Dirichlet, Gamma or multi-binary heads; use method='exact'."
+                f"Dirichlet, Gamma, TruncatedNormal or multi-binary heads; use "
+                f"method='exact'."
             )
         return segment_trgppo_log_bounds(
             others, batch_shape, dtype, delta, clip_epsilon, advantage, validate,
@@ -1378,10 +1409,25 @@ def policy_kl(
             kl = policy_kl(head, new.dists[name])
             total = total + kl.reshape(*batch_shape, -1).sum(-1)
         return total
+    if isinstance(unwrap(old), TruncatedNormalBase):
+        return _truncated_normal_policy_kl(old, new)
     if is_discrete(old) or is_segment_family(old) or is_multi_binary(old):
         return D.kl_divergence(old, new)
     loc0, scale0, _ = gaussian_parts(old)
     return diag_gaussian_kl(loc0, scale0, new)
+
+
+def _truncated_normal_policy_kl(old: D.Distribution, new: D.Distribution) -> torch.Tensor:
+    # torch registers no KL for TorchRL's TruncatedNormal: the family's own, summed over
+    # the coordinates its Independent wrappers reinterpret
+    event_dims, dist = 0, old
+    while isinstance(dist, D.Independent):
+        event_dims += dist.reinterpreted_batch_ndims
+        dist = dist.base_dist
+    b0, b1 = unwrap(old), unwrap(new)
+    parts = (b0.loc, b0.scale, b1.loc, b1.scale, b0._non_std_a, b0._non_std_b)
+    kl = truncated_normal_kl(*(p.to(torch.float64) for p in parts)).to(b0.loc.dtype)
+    return kl.sum(tuple(range(-event_dims, 0))) if event_dims else kl
 
 
 def diag_gaussian_kl(loc0, scale0, new: D.Distribution) -> torch.Tensor:

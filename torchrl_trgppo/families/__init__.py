@@ -7,9 +7,10 @@ a file.
 * :mod:`~torchrl_trgppo.families.gaussian`, :mod:`~torchrl_trgppo.families.categorical`
   -- the closed-form heads (whitened Gaussian coordinates; categorical, Bernoulli and
   multi-binary heads);
-* :mod:`~torchrl_trgppo.families.dirichlet` (Dirichlet, Beta) and
-  :mod:`~torchrl_trgppo.families.gamma` -- the heads whose mean-to-natural map is solved
-  by Newton steps.
+* :mod:`~torchrl_trgppo.families.dirichlet` (Dirichlet, Beta),
+  :mod:`~torchrl_trgppo.families.gamma` and
+  :mod:`~torchrl_trgppo.families.truncated_normal` (TorchRL's ``TruncatedNormal``) --
+  the heads whose mean-to-natural map is solved by Newton steps.
 
 Pure torch on plain tensors, as :mod:`torchrl_trgppo.kl2clip`; the TorchRL side
 (which distribution is which head) is :mod:`torchrl_trgppo.bounds`.
@@ -27,6 +28,7 @@ from torchrl_trgppo.families.segment import (
     segment_needed_kl,
     segment_point,
 )
+from torchrl_trgppo.families.truncated_normal import TruncatedNormalHead, truncated_normal_kl
 
 __all__ = [
     "BetaHead",
@@ -36,8 +38,10 @@ __all__ = [
     "GaussianHead",
     "SegmentHead",
     "SegmentPoint",
+    "TruncatedNormalHead",
     "segment_delta_from_epsilon",
     "segment_log_bounds",
     "segment_needed_kl",
     "segment_point",
+    "truncated_normal_kl",
 ]

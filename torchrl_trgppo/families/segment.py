@@ -204,10 +204,18 @@ def _check_delta(delta, like: torch.Tensor, validate: bool) -> torch.Tensor:
     return delta_t
 
 
-def _start(t: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
-    # eta of a first |t| (kept inside (0, 1/2], where every head's segment is)
+def _start(t: torch.Tensor, upper: torch.Tensor, end: torch.Tensor | None) -> torch.Tensor:
+    # eta of a first |t| (kept inside (0, 1/2], where every head's segment is), through
+    # _t_of_eta's map on each side: below, t = end sigmoid(eta) where a head knows its
+    # end (a far end, a Gaussian coordinate near its mode, would otherwise put the first
+    # point far beyond a numerical head's edge), else t = -exp(eta)
     tq = t.clamp(1e-20, 0.5)
-    return torch.where(upper, torch.log(tq) - torch.log1p(-tq), torch.log(tq))
+    low = torch.log(tq)
+    if end is not None:
+        finite = torch.isfinite(end)
+        y = (tq / torch.where(finite, -end, 1.0)).clamp(1e-30, 0.5)
+        low = torch.where(finite, torch.log(y) - torch.log1p(-y), low)
+    return torch.where(upper, torch.log(tq) - torch.log1p(-tq), low)
 
 
 def segment_log_bounds(
@@ -245,8 +253,9 @@ def segment_log_bounds(
     batch = torch.broadcast_shapes(curvature.shape, delta_t.shape)
     upper = torch.tensor([False, True], device=curvature.device).view(2, *([1] * len(batch)))
     target = delta_t.expand(batch)
+    end = lower_end(heads)
     # the second-order estimate KL ~ curvature t^2 / 2
-    eta = _start(torch.sqrt(2.0 * target / curvature.clamp_min(1e-300)), upper)
+    eta = _start(torch.sqrt(2.0 * target / curvature.clamp_min(1e-300)), upper, end)
     eta = eta.expand(2, *batch).clone()
     log_delta = torch.log(target.clamp_min(1e-300))
 
@@ -254,7 +263,6 @@ def segment_log_bounds(
         kl = point.kl.clamp_min(1e-300)
         return torch.log(kl) - log_delta, t * point.info / kl
 
-    end = lower_end(heads)
     eta = _solve(heads, f_of, eta, upper, steps, end)
     t, omt, _ = _t_of_eta(eta, upper, end)
     log_ratio = segment_point(heads, t, omt).log_ratio
@@ -330,9 +338,9 @@ def _needed_kl(heads, advantage, log_low, log_high, steps):
         # sign * log r - |target|: increasing in eta on either side
         return sign * point.log_ratio - target, sign * omt * point.info
 
-    # the first-order estimate log r ~ curvature t
-    eta = _start(target / curvature.clamp_min(1e-300), upper).expand(2, *batch).clone()
     end = lower_end(heads)
+    # the first-order estimate log r ~ curvature t
+    eta = _start(target / curvature.clamp_min(1e-300), upper, end).expand(2, *batch).clone()
     eta = _solve(heads, f_of, eta, upper, steps, end)
     t, omt, _ = _t_of_eta(eta, upper, end)
     point = segment_point(heads, t, omt)
