@@ -564,6 +564,11 @@ def test_compiles_with_fullgraph(kind):
     a, b = eager(td.clone()), compiled(td.clone())
     for key in keys:
         torch.testing.assert_close(b[key], a[key], rtol=1e-5, atol=1e-6)
+    if kind == "mujoco":
+        # the defaults (validate=True) do not compile: the error says why and what to set
+        checked = torch.compile(TRGClipPPOLoss(actor, critic()), fullgraph=True)
+        with pytest.raises(Exception, match=r"validate=True\) checks every batch"):
+            checked(td.clone())
 
 
 @pytest.mark.parametrize(
@@ -1157,11 +1162,42 @@ def test_stored_bounds_at_nested_keys_are_the_ones_used():
     td = batch(actor)
     td["trg", "low"] = torch.full((B,), math.log(0.5))
     td["trg", "high"] = torch.full((B,), math.log(2.0))
-    loss = TRGClipPPOLoss(actor, critic(), log_statistics=True)
+    # bounds written by hand carry no record of what made them: taken as they are only
+    # where the loss is built to
+    with pytest.raises(ValueError, match=r"carry no record.*stored_bounds='use'"):
+        loss = TRGClipPPOLoss(actor, critic())
+        loss.set_keys(log_low=("trg", "low"), log_high=("trg", "high"))
+        loss(td.clone())
+    loss = TRGClipPPOLoss(actor, critic(), log_statistics=True, stored_bounds="use")
     loss.set_keys(log_low=("trg", "low"), log_high=("trg", "high"))
     out = loss(td)
     torch.testing.assert_close(out["clip_upper_max"], torch.tensor(2.0))
     torch.testing.assert_close(out["clip_lower_min"], torch.tensor(0.5))
+
+
+def test_stored_bounds_made_with_other_settings_are_refused_by_name():
+    """KLToClip(delta=0.01) then a loss with delta=0.5: the loss's settings would be
+    silently ignored; it refuses the stored bounds and names both deltas, takes them with
+    stored_bounds='use', and takes them silently where the settings are the same (a
+    shared, annealed clip_epsilon included)."""
+    actor = gaussian_actor(IndependentNormal)
+    td = KLToClip(actor, delta=0.01)(batch(actor))
+    with pytest.raises(ValueError, match=r"delta: 0.01 stored, 0.5 here"):
+        TRGClipPPOLoss(actor, critic(), delta=0.5)(td.clone())
+    TRGClipPPOLoss(actor, critic(), delta=0.5, stored_bounds="use")(td.clone())
+    loss = TRGClipPPOLoss(actor, critic(), delta=0.01, anneal_factor=0.5)
+    with pytest.raises(ValueError, match=r"anneal_factor: 1 stored, 0.5 here"):
+        loss(td.clone())
+    loss.anneal_factor = 1.0
+    out = loss(td.clone())  # the same settings: taken
+    assert torch.isfinite(out["loss_objective"])
+    # a schedule shared with the loss: the record follows the buffer annealed in place
+    kl_to_clip = KLToClip(actor, delta=0.01, clip_epsilon=loss.clip_epsilon)
+    loss.clip_epsilon.mul_(0.5)
+    out = loss(kl_to_clip(batch(actor)))
+    assert torch.isfinite(out["loss_objective"])
+    with pytest.raises(ValueError, match=r"clip_epsilon_low: 0.1 stored, 0.2 here"):
+        TRGClipPPOLoss(actor, critic(), delta=0.01)(kl_to_clip(batch(actor)))
 
 
 def test_kl_statistics_fall_back_to_the_per_sample_estimate():
@@ -1271,3 +1307,22 @@ def test_asymmetric_auto_delta_matches_each_side(side):
         bernoulli_kl(log_prob[2], log_prob[2] + math.log1p(-0.15)).item(),
     )
     assert discrete_delta_from_epsilon(log_prob, adv, eps).item() == pytest.approx(want, rel=1e-12)
+
+
+def test_epsilon_assigned_after_construction_is_checked():
+    """kl_to_clip.clip_epsilon = 1.5 gave all-NaN bounds at the next batch; it now stops
+    where it arrives, for KLToClip and the loss alike, a number or a tensor."""
+    actor = gaussian_actor(IndependentNormal)
+    kl_to_clip = KLToClip(actor)
+    loss = TRGClipPPOLoss(actor, critic())
+    for module, value in ((kl_to_clip, 1.5), (kl_to_clip, torch.tensor(-0.1)),
+                          (loss, torch.tensor(1.5))):  # fmt: skip
+        with pytest.raises(ValueError, match="clip_epsilon"):
+            module.clip_epsilon = value
+    loss.clip_epsilon = torch.tensor(0.1)
+    kl_to_clip.clip_epsilon = 0.1
+    out = loss(kl_to_clip(batch(actor)))
+    assert torch.isfinite(out["loss_objective"])
+    pair = TRGClipPPOLoss(actor, critic(), clip_epsilon=(0.2, 0.3))
+    with pytest.raises(ValueError, match="clip_epsilon low"):
+        pair.clip_epsilon_low = torch.tensor(1.2)

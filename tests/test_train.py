@@ -573,3 +573,32 @@ def test_stacked_normalization_is_the_wrappers_bit_for_bit(paper):
             assert sa.keys() == sb.keys()
             assert all(torch.equal(sa[k], sb[k]) for k in sa)
     assert resets > 4  # the reset path ran
+
+
+def test_one_run_per_folder(tmp_path):
+    """A second process on a live run's folder is refused with one line naming the
+    holder (exit 2, the folder untouched by it); the lock dies with its holder, so a
+    killed run's folder takes the next run (its stale run.lock no obstacle)."""
+    overrides = ["env=cartpole", "total_frames=10240000", *SMALL]
+    cmd = [
+        sys.executable,
+        str(ROOT / "examples" / "train.py"),
+        *EAGER,
+        f"hydra.run.dir={tmp_path}",
+        *overrides,
+    ]
+    first = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 120
+        while time.time() < deadline and not (tmp_path / "metrics.csv").exists():
+            time.sleep(0.2)
+        assert (tmp_path / "run.lock").read_text().startswith(f"pid {first.pid} ")
+        second = run_cli(tmp_path, *overrides)
+        assert second.returncode == 2, second.stderr[-2000:]
+        lines = second.stderr.strip().splitlines()
+        assert len(lines) == 1 and f"in use by pid {first.pid}" in lines[0], lines
+    finally:
+        first.kill()
+        first.wait()
+    after = run_cli(tmp_path, *overrides[:1], "total_frames=512", *SMALL, "resume=false")
+    assert after.returncode == 0, after.stderr[-2000:]

@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import zlib
 from collections.abc import Callable
 from dataclasses import InitVar, dataclass, field
 
@@ -69,7 +70,10 @@ from torchrl_trgppo.kl2clip import (
 )
 
 __all__ = [
+    "EPSILON_SETTINGS",
+    "RECORD_FIELDS",
     "STATISTICS",
+    "STORED_BOUNDS",
     "Bounds",
     "BoundsAttributes",
     "BoundsSettings",
@@ -78,6 +82,7 @@ __all__ = [
     "anneal_log_bounds",
     "bound_statistics",
     "check_advantage",
+    "check_epsilon_setting",
     "check_seed_dims",
     "check_trgppo_settings",
     "composite_batch_shape",
@@ -113,6 +118,15 @@ _DISCRETE = (D.Categorical, D.OneHotCategorical, D.Bernoulli)
 # TorchRL's TruncatedNormal is an Independent of TruncatedNormalBase
 _SEGMENT_FAMILIES = (D.Beta, D.Dirichlet, D.Gamma, TruncatedNormalBase)
 _FAMILIES_DOC = "docs/math.rst, 'Adding a family'"
+# what a loss does with bounds already in the data (BoundsSettings.stored_bounds)
+STORED_BOUNDS = ("check", "use")
+# the settings a bounds record holds, in its order (BoundsSource.record)
+RECORD_FIELDS = (
+    "policy", "method", "delta", "delta_side", "clip_epsilon_low", "clip_epsilon_high",
+    "anneal_factor", "truncate",
+)  # fmt: skip
+# a policy's distribution class by the CRC-32 of its name, for the messages
+_RECORDED_CLASSES: dict[float, str] = {}
 
 
 def is_discrete(dist: D.Distribution) -> bool:
@@ -573,6 +587,11 @@ class BoundsSettings:
             (0, 1] (:func:`anneal_log_bounds`).
         validate: check the inputs for NaN/infinite values (one host read per batch).
         seed_dims: leading batch dimensions that index independent runs.
+        stored_bounds: what a loss does with bounds already in the data: ``"check"``
+            (the default) takes them only where the record ``KLToClip`` writes beside
+            them (:meth:`BoundsSource.record`) says they were made with these settings
+            and refuses them otherwise, naming both; ``"use"`` takes them as they are,
+            whatever made them.
         clip_epsilon: PPO's :math:`\\epsilon` as the caller holds it, checked here (its
             value read once, at construction) and not kept: the caller passes its own,
             possibly scheduled, epsilon to every :class:`BoundsSource` call.
@@ -588,6 +607,7 @@ class BoundsSettings:
     anneal_factor: float = 1.0
     validate: bool = True
     seed_dims: int = 0
+    stored_bounds: str = "check"
     clip_epsilon: InitVar[float | torch.Tensor | None] = None
 
     def __post_init__(self, clip_epsilon):
@@ -597,10 +617,32 @@ class BoundsSettings:
         if not isinstance(self.validate, bool):
             raise ValueError(f"validate must be True or False, got {self.validate!r}.")
         object.__setattr__(self, "seed_dims", check_seed_dims(self.seed_dims))
+        if self.stored_bounds not in STORED_BOUNDS:
+            raise ValueError(
+                f"stored_bounds must be one of {STORED_BOUNDS}, got {self.stored_bounds!r}."
+            )
 
     @property
     def auto(self) -> bool:
         return isinstance(self.delta, str)
+
+
+# PPO's epsilon as the modules keep it: one value, or ClipPPOLoss's asymmetric pair
+EPSILON_SETTINGS = ("clip_epsilon", "clip_epsilon_low", "clip_epsilon_high")
+
+
+def check_epsilon_setting(name: str, value) -> None:
+    """A module's ``clip_epsilon`` (or ``clip_epsilon_low``/``_high``) assigned after
+    construction, checked as the constructor checks it (its value read: an assignment
+    is rare, a bad value gives NaN bounds at the next batch)."""
+    if value is None:
+        return
+    if name == "clip_epsilon_low":
+        check_clip_epsilon((value, 0.0), read=True)
+    elif name == "clip_epsilon_high":
+        check_clip_epsilon((0.0, value), read=True)
+    else:
+        check_clip_epsilon(value, read=True)
 
 
 def _setting_property(name: str) -> property:
@@ -617,7 +659,8 @@ def _setting_property(name: str) -> property:
 class BoundsAttributes:
     """The :class:`BoundsSettings` of a module's ``bounds_source`` as its attributes
     (``loss.delta``, ``kl_to_clip.anneal_factor = 0.5``, ...): read there, and set there
-    by replacing the settings, which checks them again."""
+    by replacing the settings, which checks them again; PPO's epsilon
+    (:data:`EPSILON_SETTINGS`) assigned there is checked too."""
 
     delta = _setting_property("delta")
     method = _setting_property("method")
@@ -626,6 +669,14 @@ class BoundsAttributes:
     anneal_factor = _setting_property("anneal_factor")
     validate = _setting_property("validate")
     seed_dims = _setting_property("seed_dims")
+    stored_bounds = _setting_property("stored_bounds")
+
+    def __setattr__(self, name, value):
+        # PPO's epsilon assigned after construction is checked as the constructor
+        # checks it: a bad value would give NaN bounds at the next batch
+        if name in EPSILON_SETTINGS:
+            check_epsilon_setting(name, value)
+        super().__setattr__(name, value)
 
 
 # --------------------------------------------------------------------------------------
@@ -1177,6 +1228,50 @@ class BoundsSource:
         # where the old Gaussian's loc/scale sit in the data (None: rebuild the
         # distribution), read once: per minibatch it is Python cost
         self.gaussian = stored_gaussian(self.prob_module)
+        cls = self.prob_module.distribution_class
+        name = getattr(cls, "__qualname__", None) or type(cls).__name__
+        self.policy_code = float(zlib.crc32(name.encode()))
+        _RECORDED_CLASSES[self.policy_code] = name
+        self._record_cache: tuple | None = None
+
+    def record(self, clip_epsilon, like: torch.Tensor) -> torch.Tensor:
+        """The settings that make this source's bounds, as the float64 vector
+        :data:`RECORD_FIELDS` names, on ``like``'s device: the policy's distribution class
+        (the CRC-32 of its name), ``method`` and ``delta_side`` (their index), ``delta``
+        (its value; -1 for ``"auto"``; ``-2 - sum`` for a tensor of several values),
+        PPO's epsilon on each side (``clip_epsilon``, a number, a tensor or a pair), the
+        anneal factor and the truncation. ``KLToClip`` writes it beside the bounds; a
+        loss with ``stored_bounds="check"`` compares it with its own."""
+        s = self.settings
+        eps = clip_epsilon if isinstance(clip_epsilon, (tuple, list)) else (clip_epsilon,) * 2
+        key = (s, like.device, *(e if not isinstance(e, torch.Tensor) else None for e in eps))
+        if (
+            self._record_cache is not None
+            and self._record_cache[0] == key
+            and not any(isinstance(e, torch.Tensor) for e in eps)
+        ):
+            return self._record_cache[1]
+        if isinstance(s.delta, str):
+            delta = -1.0
+        elif isinstance(s.delta, torch.Tensor):
+            d = s.delta.detach().to(device=like.device, dtype=torch.float64)
+            delta = d.reshape(()) if d.numel() == 1 else -2.0 - d.sum()
+        else:
+            delta = float(s.delta)
+        # epsilon in float32: ClipPPOLoss keeps it in a float32 buffer, KLToClip often
+        # as the Python float it was given
+        eps = [torch.as_tensor(e, device=like.device).detach().to(torch.float32) for e in eps]
+        values = [
+            self.policy_code, float(GAUSSIAN_METHODS.index(s.method)), delta,
+            float(DELTA_SIDES.index(s.delta_side)), *eps, float(s.anneal_factor),
+            float(s.truncate),
+        ]  # fmt: skip
+        out = torch.stack([
+            torch.as_tensor(v, dtype=torch.float64, device=like.device).detach().reshape(())
+            for v in values
+        ])  # fmt: skip
+        self._record_cache = (key, out)
+        return out
 
     def __call__(
         self,
@@ -1204,6 +1299,15 @@ class BoundsSource:
             caller: the name the error messages give.
         """
         s = self.settings
+        if s.validate and torch.compiler.is_compiling():
+            # the checks read the batch on the host, which a graph cannot: say so before
+            # torch.compile(fullgraph=True) fails on the first of them
+            raise RuntimeError(
+                f"{caller}(validate=True) checks every batch on the host, which "
+                f"torch.compile(fullgraph=True) cannot trace: build it with validate=False "
+                f"to compile it (and check the data eagerly, e.g. with KLToClip once per "
+                f"batch)."
+            )
         eps = host_epsilon(clip_epsilon)
         present = tensordict.keys(True)
         if stored and (keys.log_low in present or keys.log_high in present):
@@ -1276,19 +1380,80 @@ class BoundsSource:
                 f"{tuple(log_low.shape)}/{tuple(log_high.shape)}, but the log-prob has shape "
                 f"{tuple(batch_shape)}; they must match (one bound per sample)."
             )
+        record = None
+        if self.settings.stored_bounds == "check":
+            record = self._stored_record(tensordict, keys, present, batch_shape)
         if self.settings.validate and log_low.device.type != "meta":
-            self._check_stored(tensordict, keys, present, log_low, log_high)
+            self._check_stored(tensordict, keys, present, log_low, log_high, record, eps)
         log_low, log_high = log_low.detach(), log_high.detach()
         if not self.settings.truncate:
             return log_low, log_high
         # idempotent for bounds KLToClip truncated with the same epsilon
         return truncate_log_bounds(log_low, log_high, eps)
 
-    def _check_stored(self, tensordict, keys, present, log_low, log_high) -> None:
-        # one host read: the bounds finite and on their sides of 0 (l <= 1 <= u), and
-        # the stored log-prob the loss's ratio is taken against finite too
+    def _stored_record(self, tensordict, keys, present, batch_shape):
+        key = getattr(keys, "bounds_record", None)
+        if key is None or key not in present:
+            raise ValueError(
+                f"the TRGPPO bounds at {keys.log_low!r}/{keys.log_high!r} carry no record "
+                f"of the settings that made them (KLToClip writes one at {key!r}), so this "
+                f"loss cannot tell whether its own settings made them: compute them with "
+                f"KLToClip, remove them to have the loss compute its own, or build the loss "
+                f"with stored_bounds='use' to take them as they are."
+            )
+        record = tensordict.get(key)
+        if record.shape != (*batch_shape, len(RECORD_FIELDS)):
+            raise ValueError(
+                f"the bounds record at {key!r} has shape {tuple(record.shape)}, not "
+                f"{(*batch_shape, len(RECORD_FIELDS))} (one record of {len(RECORD_FIELDS)} "
+                f"settings per sample, as KLToClip writes it)."
+            )
+        return record
+
+    def _record_mismatch(self, stored: torch.Tensor, own: torch.Tensor, key) -> ValueError:
+        stored, own = stored.tolist(), own.tolist()
+
+        def show(field, value):
+            if field == "policy":
+                return _RECORDED_CLASSES.get(value, f"a class of CRC-32 {int(value)}")
+            if field == "method":
+                return repr(GAUSSIAN_METHODS[int(value)])
+            if field == "delta_side":
+                return repr(DELTA_SIDES[int(value)])
+            if field == "truncate":
+                return str(bool(value))
+            if field == "delta" and value == -1.0:
+                return "'auto'"
+            if field == "delta" and value <= -2.0:
+                return f"a tensor of sum {-2.0 - value:g}"
+            return f"{value:g}"
+
+        diffs = [
+            f"{field}: {show(field, a)} stored, {show(field, b)} here"
+            for field, a, b in zip(RECORD_FIELDS, stored, own, strict=True)
+            if a != b
+        ]
+        return ValueError(
+            f"the TRGPPO bounds in the data were made with other settings than this "
+            f"loss's ({'; '.join(diffs)}; the record at {key!r}): build KLToClip with the "
+            f"loss's settings (clip_epsilon=loss.clip_epsilon shares its schedule), remove "
+            f"the bounds to have the loss compute its own, or build the loss with "
+            f"stored_bounds='use' to take them as they are."
+        )
+
+    def _check_stored(
+        self, tensordict, keys, present, log_low, log_high, record=None, eps=None
+    ) -> None:
+        # one host read: the bounds finite and on their sides of 0 (l <= 1 <= u), made
+        # with these settings (the record), and the stored log-prob the loss's ratio is
+        # taken against finite too
         low_key, high_key = keys.log_low, keys.log_high
         ok = torch.isfinite(log_low + log_high) & (log_low <= 0) & (log_high >= 0)
+        own = None
+        if record is not None:
+            own = self.record(eps, record)
+            same = (record == own).all(-1)
+            ok = ok & same
         key = keys.sample_log_prob
         log_prob = None
         if not isinstance(key, list) and key in present:
@@ -1297,6 +1462,9 @@ class BoundsSource:
             ok = ok & torch.isfinite(log_prob)
         if bool(ok.all()):
             return
+        if own is not None and not bool(same.all()):
+            first = record.reshape(-1, record.shape[-1])[int((~same).reshape(-1).nonzero()[0])]
+            raise self._record_mismatch(first, own, keys.bounds_record)
         if not bool(torch.isfinite(log_low + log_high).all()):
             raise ValueError(
                 f"the TRGPPO bounds at {low_key!r}/{high_key!r} hold NaN: whatever wrote "

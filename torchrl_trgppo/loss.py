@@ -91,6 +91,16 @@ class TRGClipPPOLoss(BoundsAttributes, ClipPPOLoss):
             per-batch discrete rule per run, as :class:`~torchrl_trgppo.KLToClip` does.
             Pair it with ``normalize_advantage_exclude_dims=(0,)`` so the advantage is
             normalised per run too. Defaults to 0.
+        stored_bounds (str): bounds already in the data (``KLToClip``'s): ``"check"``
+            (default) takes them only where the record ``KLToClip`` writes beside them
+            says this loss's settings made them (policy class, ``method``, ``delta`` or
+            its rule, ``delta_side``, ``clip_epsilon``, ``anneal_factor``,
+            ``truncate``), and otherwise refuses them, naming what differs; ``"use"``
+            takes them as they are, whatever made them, and the loss's own settings
+            then act only where it computes the bounds itself. Build ``KLToClip`` with
+            ``clip_epsilon=loss.clip_epsilon`` to share an annealed schedule. With
+            ``validate=False`` the record's presence and shape are checked, not its
+            values (that is a host read).
         **kwargs: every other ``ClipPPOLoss`` argument.
 
     Example:
@@ -124,10 +134,14 @@ class TRGClipPPOLoss(BoundsAttributes, ClipPPOLoss):
                 ``"clip_log_low"``.
             log_high: :math:`\\log u^{\\delta,\\epsilon}` per sample. Defaults to
                 ``"clip_log_high"``.
+            bounds_record: the settings that made the bounds, per sample
+                (:meth:`~torchrl_trgppo.bounds.BoundsSource.record`). Defaults to
+                ``"clip_bounds_record"``.
         """
 
         log_low: NestedKey = "clip_log_low"
         log_high: NestedKey = "clip_log_high"
+        bounds_record: NestedKey = "clip_bounds_record"
 
     default_keys = _AcceptedKeys
 
@@ -145,11 +159,12 @@ class TRGClipPPOLoss(BoundsAttributes, ClipPPOLoss):
         validate: bool = True,
         log_statistics: bool = False,
         seed_dims: int = 0,
+        stored_bounds: str = "check",
         **kwargs,
     ):
         settings = BoundsSettings(
             delta, method, delta_side, truncate, anneal_factor, validate, seed_dims,
-            clip_epsilon=clip_epsilon,
+            stored_bounds, clip_epsilon=clip_epsilon,
         )  # fmt: skip
         # TorchRL's legacy alias, mapped before we look at the actor (ClipPPOLoss maps
         # critic= itself)

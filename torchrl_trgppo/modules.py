@@ -84,7 +84,8 @@ class KLToClip(BoundsAttributes, TensorDictModuleBase):
 
     Keys (change with :meth:`set_keys`): ``action`` ("action"), ``sample_log_prob``
     (the actor's log-prob key), ``advantage`` ("advantage"), and the outputs
-    ``log_low`` ("clip_log_low") and ``log_high`` ("clip_log_high").
+    ``log_low`` ("clip_log_low"), ``log_high`` ("clip_log_high") and ``bounds_record``
+    ("clip_bounds_record": the settings that made them, which ``TRGClipPPOLoss`` checks).
 
     Example:
         >>> import torch
@@ -119,6 +120,10 @@ class KLToClip(BoundsAttributes, TensorDictModuleBase):
                 ``"clip_log_low"``.
             log_high: output, :math:`\\log u^{\\delta,\\epsilon}`. Defaults to
                 ``"clip_log_high"``.
+            bounds_record: output, the settings that made the bounds, per sample
+                (:meth:`~torchrl_trgppo.bounds.BoundsSource.record`), which
+                ``TRGClipPPOLoss`` compares with its own. Defaults to
+                ``"clip_bounds_record"``.
         """
 
         action: NestedKey = "action"
@@ -126,6 +131,7 @@ class KLToClip(BoundsAttributes, TensorDictModuleBase):
         advantage: NestedKey = "advantage"
         log_low: NestedKey = "clip_log_low"
         log_high: NestedKey = "clip_log_high"
+        bounds_record: NestedKey = "clip_bounds_record"
 
     default_keys = _AcceptedKeys
 
@@ -204,7 +210,7 @@ class KLToClip(BoundsAttributes, TensorDictModuleBase):
 
     @property
     def out_keys(self):
-        return [self.tensor_keys.log_low, self.tensor_keys.log_high]
+        return [self.tensor_keys.log_low, self.tensor_keys.log_high, self.tensor_keys.bounds_record]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         eps = (
@@ -218,4 +224,8 @@ class KLToClip(BoundsAttributes, TensorDictModuleBase):
         )  # fmt: skip
         tensordict.set(self.tensor_keys.log_low, bounds.log_low)
         tensordict.set(self.tensor_keys.log_high, bounds.log_high)
+        record = self.bounds_source.record(eps, bounds.log_high)
+        tensordict.set(
+            self.tensor_keys.bounds_record, record.expand(*bounds.log_high.shape, record.numel())
+        )
         return tensordict

@@ -110,12 +110,14 @@ def train(cfg) -> dict:
     """Run one training job in Hydra's output directory; print and return its summary.
 
     Exit status: 0 when the run trained to ``total_frames`` or ``stop_at_frames``; 2 for a
-    configuration or run folder it refuses (nothing in the folder is touched); 3 when
+    configuration or run folder it refuses (nothing in the folder is touched), a folder
+    another live run holds included (:mod:`~torchrl_trgppo.experiments.run_lock`); 3 when
     training diverged (``summary.json``'s ``status`` is ``"diverged"``); 128 + the signal's
     number after SIGINT or SIGTERM (``"stopped"``, with a checkpoint to resume from).
     """
     from hydra.core.hydra_config import HydraConfig
 
+    from torchrl_trgppo.experiments.run_lock import RunFolderBusy, lock_run_folder
     from torchrl_trgppo.experiments.trainer import ConfigError, Trainer
 
     run_dir = HydraConfig.get().runtime.output_dir
@@ -133,6 +135,12 @@ def train(cfg) -> dict:
         print(f"configuration error: {type(err).__name__}: {err}", file=sys.stderr)
         raise SystemExit(2) from None
     _show_warnings(caught)
+    # before anything is written there: one run per folder
+    try:
+        lock_run_folder(run_dir)
+    except RunFolderBusy as err:
+        print(f"run folder error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
     write_hydra_record(cfg, run_dir)
     trainer.logger = make_logger(cfg, run_dir)
     try:

@@ -255,7 +255,9 @@ class Trainer:
         if self._loss_keys is None:
             tk = self.loss.tensor_keys
             wanted = [*self.loss.in_keys, tk.advantage, tk.value_target, tk.value]
-            wanted += [getattr(tk, k) for k in ("log_low", "log_high") if hasattr(tk, k)]
+            wanted += [
+                getattr(tk, k) for k in ("log_low", "log_high", "bounds_record") if hasattr(tk, k)
+            ]
             present = set(data.keys(True, True))
             self._loss_keys = sorted(
                 {
