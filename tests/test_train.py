@@ -156,10 +156,25 @@ def test_the_kl_penalty_adapts_beta_once_per_iteration(tmp_path):
     assert per_minibatch != betas
 
 
-@pytest.mark.parametrize("kind", ["torchrl", "multisync"])
-def test_torchrl_collectors(tmp_path, kind):
+@pytest.mark.parametrize(
+    "env,kind,num_envs",
+    [
+        ("cartpole", "torchrl", 1),
+        ("cartpole", "multisync", 1),
+        # MuJoCo: one environment (TorchRL's unbatched step), several (a SerialEnv), workers
+        ("hopper", "torchrl", 1),
+        ("hopper", "torchrl", 2),
+        ("hopper", "multisync", 1),
+        pytest.param("breakout", "torchrl", 1, marks=pytest.mark.slow),
+    ],
+)
+def test_torchrl_collectors(tmp_path, env, kind, num_envs):
     evals = ["eval.every=0"] if kind == "multisync" else []
-    cfg = cfg_for("env=cartpole", f"collector.kind={kind}", "total_frames=512", *evals, *SMALL)
+    algo = ["algo=trgppo"] if env == "breakout" else []
+    cfg = cfg_for(
+        f"env={env}", *algo, f"collector.kind={kind}", f"collector.num_envs={num_envs}",
+        "total_frames=512", *evals, *SMALL,
+    )  # fmt: skip
     summary = Trainer(cfg, tmp_path).run(progress=False)
     assert summary["frames"] == 512
     assert float(rows(tmp_path / "metrics.csv")[-1]["kl_max"]) >= 0

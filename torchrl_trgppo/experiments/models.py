@@ -194,6 +194,15 @@ class SeedNormalScale(nn.Module):
 
     def forward(self, loc: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         n, d = self.log_scale.shape
+        if loc.ndim < 2:
+            # one unbatched step (TorchRL's collectors over one environment) of one run:
+            # SeedMLP kept the step's own shape
+            if n != 1:
+                raise ValueError(
+                    f"an unbatched action of shape {tuple(loc.shape)} for {n} seeds: a "
+                    f"seed-stacked actor needs the seed dimension in its input."
+                )
+            return loc, self.log_scale.reshape(d).expand_as(loc).exp().clamp_min(self.scale_lb)
         log_scale = self.log_scale.reshape(n, *([1] * (loc.ndim - 2)), d)
         return loc, log_scale.expand_as(loc).exp().clamp_min(self.scale_lb)
 
