@@ -22,6 +22,7 @@ threads: 1              # torch threads; 1 is as fast for 64-unit MLPs and lets 
 compile: null           # the update's minibatch step as one compiled graph: null for the TRGPPO algorithms
                         # (with a C++ compiler; the PPO baselines eager), true, or false (eager; see README)
 progress: true          # tqdm progress bar
+print_json: false       # also print the summary.json fields on stdout (the run always ends in words)
 
 collector:
   # fast: GymCollector (lean, in-process, checkpointed normalisation);

@@ -192,8 +192,16 @@ def test_atari_runs_a_few_steps(tmp_path):
 def test_cli_main_job_command_shape(tmp_path):
     out = run_cli(tmp_path, "total_frames=512", *SMALL)
     assert out.returncode == 0, out.stderr[-2000:]
-    assert '"timesteps_to_threshold"' in out.stdout
+    # the run ends in words; the JSON stays in summary.json unless print_json asks for it
+    lines = out.stdout.strip().splitlines()[-3:]
+    assert lines[0].startswith("hopper trgppo (modern protocol), seed 0: 512 frames in "), lines
+    assert "frames/s), status complete" in lines[0]
+    assert lines[1].startswith("  training return ") and "last evaluation return" in lines[1]
+    assert lines[2] == f"run folder: {tmp_path}"
+    assert '"timesteps_to_threshold"' not in out.stdout
     assert len(rows(tmp_path / "metrics.csv")) == 2
+    again = run_cli(tmp_path / "json", "total_frames=256", *SMALL, "print_json=true")
+    assert '"timesteps_to_threshold"' in again.stdout, again.stderr[-2000:]
 
 
 @pytest.mark.parametrize(

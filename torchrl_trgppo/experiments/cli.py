@@ -107,7 +107,9 @@ def _show_warnings(caught) -> None:
 
 
 def train(cfg) -> dict:
-    """Run one training job in Hydra's output directory; print and return its summary.
+    """Run one training job in Hydra's output directory; print its end in words
+    (:func:`~torchrl_trgppo.experiments.metrics.summary_lines`; ``print_json=true`` prints
+    the ``summary.json`` fields first) and return its summary.
 
     Exit status: 0 when the run trained to ``total_frames`` or ``stop_at_frames``; 2 for a
     configuration or run folder it refuses (nothing in the folder is touched), a folder
@@ -117,6 +119,7 @@ def train(cfg) -> dict:
     """
     from hydra.core.hydra_config import HydraConfig
 
+    from torchrl_trgppo.experiments.metrics import summary_lines
     from torchrl_trgppo.experiments.run_lock import RunFolderBusy, lock_run_folder
     from torchrl_trgppo.experiments.trainer import ConfigError, Trainer
 
@@ -148,8 +151,10 @@ def train(cfg) -> dict:
     finally:
         if trainer.logger is not None:  # TensorBoard's events are written on close
             trainer.logger.close()
-    print(json.dumps(strict_json(summary), indent=2))
-    print(f"run directory: {run_dir}")
+    if cfg.print_json:  # the summary.json fields, as scripts may want them on stdout
+        print(json.dumps(strict_json(summary), indent=2))
+    summaries = summary if isinstance(summary, list) else [summary]
+    print("\n".join(summary_lines(summaries, trainer.seed_dirs, run_dir)))
     if trainer.status == "diverged":
         raise SystemExit(3)
     if trainer.status == "stopped":  # a signal before the end (not one in its last iteration)

@@ -291,6 +291,46 @@ def summarize_metrics(path: str | Path, total_frames: int | None = None, thresho
     }
 
 
+def last_finite(values) -> float:
+    """The last finite entry of a per-iteration column (NaN if none)."""
+    values = np.asarray(values, dtype=float)
+    finite = values[np.isfinite(values)]
+    return float(finite[-1]) if len(finite) else math.nan
+
+
+def summary_lines(summaries: list[dict], seed_dirs: list, run_dir) -> list[str]:
+    """A run's end in words: the task, algorithm and protocol, frames, wall time,
+    frames/s and status, then per seed the final training return (the mean of the last
+    100 episodes) and the last evaluation return (from its ``metrics.csv``), and the run
+    folder. ``summary.json`` keeps every number."""
+
+    def number(x) -> str:
+        return "n/a" if x is None or not math.isfinite(x) else f"{x:.1f}"
+
+    first = summaries[0]
+    n = len(summaries)
+    seed = first["seed"]
+    seeds = f"seed {seed}" if n == 1 else f"{n} seeds ({seed}-{seed + n - 1})"
+    each, per_seed = (" each", " per seed") if n > 1 else ("", "")
+    wall, fps = first.get("wall_time_s", math.nan), first.get("fps", math.nan)
+    lines = [
+        f"{first['env']} {first['algo']} ({first['protocol']} protocol), {seeds}: "
+        f"{first['frames']} frames{each} in {wall:.1f} s ({fps:.0f} frames/s{per_seed}), "
+        f"status {first['status']}"
+    ]
+    for summary, d in zip(summaries, seed_dirs, strict=True):
+        path = Path(d) / "metrics.csv"
+        m = read_metrics(path) if path.exists() else {}
+        last_eval = last_finite(m["eval_return"]) if "eval_return" in m else math.nan
+        who = "" if n == 1 else f"seed {summary['seed']}: "
+        lines.append(
+            f"  {who}training return {number(summary.get('final_return_mean100'))} (mean of the "
+            f"last 100 episodes), last evaluation return {number(last_eval)}"
+        )
+    lines.append(f"run folder: {run_dir}")
+    return lines
+
+
 def plot_learning_curve(metrics_csv, out_png, title: str = "", threshold=None) -> None:
     """Return (per iteration and mean of 100 episodes) against frames."""
     import matplotlib

@@ -152,6 +152,8 @@ class TrainConfig:
     threads: int = 1
     compile: bool | None = None
     progress: bool = True
+    # the summary.json fields on stdout too, before the run's end in words
+    print_json: bool = False
     collector: CollectorConfig = field(default_factory=CollectorConfig)
     ppo: PPOConfig = field(default_factory=PPOConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
