@@ -625,3 +625,13 @@ def test_one_run_per_folder(tmp_path):
         first.wait()
     after = run_cli(tmp_path, *overrides[:1], "total_frames=512", *SMALL, "resume=false")
     assert after.returncode == 0, after.stderr[-2000:]
+
+
+def test_a_plain_run_prints_no_dependency_warning(tmp_path):
+    """HalfCheetah's XML (gymnasium's) makes MuJoCo warn of a deprecated compiler
+    attribute at every environment built: dropped where gymnasium compiles the model;
+    nothing else of a dependency warns in a plain run."""
+    out = run_cli(tmp_path, "env=halfcheetah", "total_frames=256", *SMALL)
+    assert out.returncode == 0, out.stderr[-2000:]
+    text = out.stdout + out.stderr
+    assert "settotalmass" not in text and "Warning" not in text and "WARNING" not in text, text

@@ -13,7 +13,9 @@ task's own.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import sys
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -386,6 +388,35 @@ class _SignReward(gym.RewardWrapper):
         return float(np.sign(reward))
 
 
+# gymnasium's half_cheetah.xml sets the compiler attribute settotalmass, which MuJoCo 3.3
+# and later deprecate with a warning at every compile (each environment built, training
+# and evaluation alike); the model is as specified and the fix belongs to gymnasium's XML
+_SETTOTALMASS = "compiler attribute 'settotalmass' is deprecated"
+
+
+@contextlib.contextmanager
+def _without_settotalmass_warning():
+    # while gymnasium compiles a MuJoCo model: that one warning dropped, any other
+    # printed as MuJoCo prints it
+    import mujoco
+
+    previous = mujoco.get_mju_user_warning()
+
+    def warn(message: str) -> None:
+        if _SETTOTALMASS in message:
+            return
+        if previous is not None:
+            previous(message)
+        else:
+            print(f"WARNING: {message}", file=sys.stderr)
+
+    mujoco.set_mju_user_warning(warn)
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
 def make_gym_env(spec: EnvSpec, seed: int) -> gym.Env:
     """Build one seeded gymnasium environment with Baselines' preprocessing."""
     if spec.kind == "atari":
@@ -401,7 +432,11 @@ def make_gym_env(spec: EnvSpec, seed: int) -> gym.Env:
         env = gym.wrappers.FrameStackObservation(env, 4)
         env = _SignReward(env)
     else:
-        env = gym.make(spec.id, disable_env_checker=True)
+        quiet = (
+            _without_settotalmass_warning() if spec.kind == "mujoco" else contextlib.nullcontext()
+        )
+        with quiet:
+            env = gym.make(spec.id, disable_env_checker=True)
         env = RawReturn(env)
         if isinstance(env.action_space, gym.spaces.Box) and spec.clip_action:
             # the policy is an unbounded Gaussian, as in Baselines: the env sees it clipped
