@@ -19,7 +19,13 @@ extensions = [
     "sphinx-mathjax-offline",  # MathJax served from the built site: readable offline
     "sphinx.ext.viewcode",
     "sphinx.ext.intersphinx",
+    # the results' Markdown (results/*/NOTES.md, table.md) parsed where it is included:
+    # its tables are HTML tables
+    "myst_parser",
 ]
+# the included Markdown links to files of the repository, not to pages of this site, and
+# its fragments start at "##" (a section of the page that includes them)
+suppress_warnings = ["myst.xref_missing", "myst.header"]
 napoleon_google_docstring = True
 napoleon_numpy_docstring = False
 autodoc_member_order = "bysource"
@@ -40,3 +46,5 @@ import clip_ranges  # noqa: E402
 
 clip_ranges.main(os.path.join(os.path.dirname(__file__), "_static", "clip_ranges.png"))
 html_static_path = ["_static"]
+# wide tables scroll inside their box instead of running off the page
+html_css_files = ["tables.css"]

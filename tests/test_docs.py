@@ -37,6 +37,11 @@ def test_the_docs_render_their_math_offline_and_list_the_api(tmp_path):
 
     out = tmp_path / "html"
     assert build_main(["-W", "--keep-going", "-q", "-b", "html", str(DOCS), str(out)]) == 0
+    # the results' Markdown parsed: HTML tables, no Markdown table rows left as text, and
+    # the stylesheet that lets a wide table scroll in its box
+    results = (out / "results.html").read_text()
+    assert results.count("<table") >= 2 and "|---|" not in results
+    assert "_static/tables.css" in results
     math_page = (out / "math.html").read_text()
     # typeset from the site's own copy of MathJax, no network
     assert re.search(r'src="_static/mathjax/[^"]+\.js"', math_page)
