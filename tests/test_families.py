@@ -206,6 +206,10 @@ TRUNCATED_NORMAL_CASES = [
     (0.0, 0.3, -1.0, 1.0, 0.2, 0.05),  # the support holds nearly all the normal's mass
     (1.61, 0.0196, -1.0, 1.0, 1.0, 0.01),  # the support 31 scales away, the action at its edge
     (0.0, 50.0, -1.0, 1.0, 0.3, 0.05),  # nearly uniform: the upper bound at the class's edge
+    # a large delta: the upper bound's t beyond 1/2 (the far side's digits), the lower one
+    # next to the domain's edge
+    (0.0, 0.3, -1.0, 1.0, 0.2, 2.0),
+    (0.0, 1.0, -1.0, 1.0, 0.5, 1.5),
     pytest.param(0.0, 1.0, -1.0, 1.0, 0.9, 0.05, marks=pytest.mark.slow),
     pytest.param(0.5, 2.0, -1.0, 1.0, -0.9, 0.1, marks=pytest.mark.slow),
     pytest.param(2.0, 0.5, -1.0, 1.0, 0.95, 0.05, marks=pytest.mark.slow),  # mean outside
