@@ -155,3 +155,23 @@ def test_a_missing_advantage_is_a_key_error_naming_it():
     cat = categorical_actor()
     with pytest.raises(KeyError, match="advantage"):
         KLToClip(cat)(batch(cat).exclude("advantage"))
+
+
+def test_a_log_prob_above_zero_is_named():
+    """A positive log-probability (a probability above 1) was clamped to 0 by the
+    per-batch delta rule, its sample dropped unseen; it now stops with its name, in the
+    rule and through the bounds."""
+    from torch import distributions as D
+
+    from torchrl_trgppo import discrete_delta_from_epsilon
+    from torchrl_trgppo.bounds import trgppo_log_bounds
+
+    lp = torch.tensor([-0.5, 0.3, -1.0])
+    adv = torch.tensor([1.0, 1.0, -1.0])
+    with pytest.raises(ValueError, match=r"log_prob must be a log-probability \(<= 0\)"):
+        discrete_delta_from_epsilon(lp, adv, 0.2)
+    assert torch.isfinite(discrete_delta_from_epsilon(lp.clamp(max=0), adv, 0.2))
+    dist = D.Categorical(logits=torch.zeros(3, 4))
+    action = torch.tensor([0, 1, 2])
+    with pytest.raises(ValueError, match=r"log_prob must be a log-probability \(<= 0\)"):
+        trgppo_log_bounds(dist, action, lp, "auto", 0.2, advantage=adv)

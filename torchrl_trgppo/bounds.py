@@ -442,11 +442,13 @@ def resolve_delta(
                 "KLToClip, or set a numeric delta."
             )
         if not seed_dims:
-            return discrete_delta_from_epsilon(log_prob, advantage, clip_epsilon)
+            # log_prob is checked where the bounds are computed (discrete_log_bounds)
+            return discrete_delta_from_epsilon(log_prob, advantage, clip_epsilon, validate=False)
         runs = log_prob.shape[:seed_dims]
         per_run = discrete_delta_from_epsilon(
-            log_prob.reshape(*runs, -1), advantage.reshape(*runs, -1), clip_epsilon, dim=-1
-        )
+            log_prob.reshape(*runs, -1), advantage.reshape(*runs, -1), clip_epsilon, dim=-1,
+            validate=False,
+        )  # fmt: skip
         return per_run.reshape(*runs, *([1] * (log_prob.ndim - seed_dims)))
     action_dim = dist.event_shape[-1] if len(dist.event_shape) else dist.batch_shape[-1]
     return gaussian_auto_delta(clip_epsilon, int(action_dim), method, delta_side)
@@ -1137,9 +1139,8 @@ def composite_trgppo_log_bounds(
     if d == 0 and m == 1:  # one categorical head: that head's bound, in its dtype
         log_prob = log_prob.to(dtype)
         if auto:
-            delta = _per_run(
-                discrete_delta_from_epsilon, log_prob, advantage, clip_epsilon, seed_dims
-            )
+            rule = functools.partial(discrete_delta_from_epsilon, validate=False)
+            delta = _per_run(rule, log_prob, advantage, clip_epsilon, seed_dims)
         log_low, log_high = discrete_log_bounds(log_prob[..., 0], delta, validate=validate)
         return _finish(log_low, log_high, clip_epsilon, truncate, anneal_factor)
     if method != "exact":

@@ -187,6 +187,22 @@ def _check_finite(name: str, x: torch.Tensor, validate: bool) -> None:
         raise ValueError(f"{name} holds NaN or infinite entries.")
 
 
+def _check_log_prob(log_prob: torch.Tensor, validate: bool, finite: bool = True) -> None:
+    # a log-probability: at most 0, up to rounding (_LOG_PROB_TOL), and finite unless
+    # finite=False (the per-batch rule lets a NaN through, to a NaN delta of its run)
+    _check_finite("log_prob", log_prob, validate and finite)
+    if (
+        validate
+        and log_prob.numel()
+        and log_prob.device.type != "meta"
+        and bool((log_prob > _LOG_PROB_TOL).any())
+    ):
+        raise ValueError(
+            f"log_prob must be a log-probability (<= 0); got a maximum of "
+            f"{log_prob.max().item():.3g}."
+        )
+
+
 # --------------------------------------------------------------------------------------
 # Discrete actions
 # --------------------------------------------------------------------------------------
@@ -303,17 +319,7 @@ def discrete_log_bounds(
         >>> log_high.exp()  # the rare action may grow much more than PPO's 1.2
         tensor([1.0549, 1.7038])
     """
-    _check_finite("log_prob", log_prob, validate)
-    if (
-        validate
-        and log_prob.numel()
-        and log_prob.device.type != "meta"
-        and bool((log_prob > _LOG_PROB_TOL).any())
-    ):
-        raise ValueError(
-            f"log_prob must be a log-probability (<= 0); got a maximum of "
-            f"{log_prob.max().item():.3g}."
-        )
+    _check_log_prob(log_prob, validate)
     out_dtype = log_prob.dtype
     dtype = _compute_dtype(log_prob.device)
     lp = log_prob.to(dtype)
@@ -347,6 +353,7 @@ def discrete_delta_from_epsilon(
     advantage: torch.Tensor,
     clip_epsilon: float,
     dim: int | None = None,
+    validate: bool = True,
 ) -> torch.Tensor:
     """The paper's per-batch choice of delta for discrete actions (Section 5.2).
 
@@ -370,6 +377,9 @@ def discrete_delta_from_epsilon(
             (``ClipPPOLoss``'s asymmetric range): ``g(p+, 1+high)`` and ``g(p-, 1-low)``.
         dim: reduce over this dimension only (one batch per remaining index, e.g. one
             per independent run), keeping it with size 1. Default: the whole tensor.
+        validate: check that ``log_prob`` is finite and at most 0 up to rounding, as
+            :func:`discrete_log_bounds` does (a host synchronisation); the bounds layer,
+            which checks it there, passes False.
 
     Returns:
         A 0-d tensor (or, with ``dim``, ``log_prob``'s shape with ``dim`` of size 1) in
@@ -383,6 +393,7 @@ def discrete_delta_from_epsilon(
         0.0413
     """
     check_clip_epsilon(clip_epsilon)
+    _check_log_prob(log_prob, validate, finite=False)
     if log_prob.numel() != advantage.numel():
         raise ValueError(
             f"advantage must have one entry per log_prob; got {advantage.numel()} and "
