@@ -119,10 +119,7 @@ def test_heads_share_one_multiplier():
     assert bool((kl > 0).all())
 
 
-def test_composite_steps_table():
-    """Each row of the joint solver's steps table reaches 1e-9 of the converged bound at
-    its largest delta, over mixed heads with spread-out Gaussian coordinates and rare
-    actions (p down to 1e-6). Fails if a row's steps are cut or the solver slows."""
+def _steps_cases():
     rng = torch.Generator().manual_seed(2)
     cases = []
     for d, m, spread, rare in [
@@ -135,6 +132,16 @@ def test_composite_steps_table():
         z = torch.randn(120, d, generator=rng, dtype=F64) * spread
         log_prob = (torch.rand(120, m, generator=rng, dtype=F64).log() * rare).clamp_min(-13.8)
         cases.append((z, log_prob))
+    return cases
+
+
+def test_composite_steps_table(monkeypatch):
+    """Each row of the joint solver's steps table reaches 1e-9 of the converged bound at
+    its largest delta, over mixed heads with spread-out Gaussian coordinates and rare
+    actions (p down to 1e-6), with every step run (as on an accelerator). Fails if a
+    row's steps are cut or the solver slows."""
+    monkeypatch.setattr(kl2clip, "STOP_WHEN_SETTLED", False)
+    cases = _steps_cases()
     table = kl2clip._COMPOSITE_STEPS
     for top, steps in table:
         for z, log_prob in cases:
@@ -147,6 +154,59 @@ def test_composite_steps_table():
                 kl2clip._COMPOSITE_STEPS = table
             err = ((got - converged).abs() / converged.abs().clamp_min(1e-300)).max().item()
             assert err < 1e-9, (top, steps, z.shape, log_prob.shape, err)
+
+
+@pytest.mark.parametrize("delta", [1e-5, 0.02, 0.3, 2.0])
+def test_stopping_once_settled_gives_the_fixed_steps_values(monkeypatch, delta):
+    """On the CPU the joint solver and its epsilon rule stop once every root has
+    settled (plain Newton first, the safeguarded iteration where some root does not
+    settle): the same bounds and delta as every fixed step run, to 1e-10 (the
+    rounding of a solve at delta = 1e-5; the steps table asks 1e-9), over the
+    steps table's hard cases (rare actions next to their pole, |z| up to 150), in far
+    fewer evaluations on ordinary inputs. Fails if a root is taken as settled before it
+    is, or if the early stop never happens."""
+    calls = []
+    evaluate = kl2clip._JointFamily.kl2_and_slope
+
+    def counted(self, eta):
+        calls.append(1)
+        return evaluate(self, eta)
+
+    monkeypatch.setattr(kl2clip._JointFamily, "kl2_and_slope", counted)
+    fallbacks = []
+    bracketed = kl2clip._bracketed_roots
+
+    def spied(*args):
+        fallbacks.append(kl2clip.STOP_WHEN_SETTLED)
+        return bracketed(*args)
+
+    monkeypatch.setattr(kl2clip, "_bracketed_roots", spied)
+    for z, log_prob in _steps_cases():
+        adv = torch.randn(z.shape[0], generator=torch.Generator().manual_seed(5), dtype=F64)
+        out = {}
+        for stop in (True, False):
+            monkeypatch.setattr(kl2clip, "STOP_WHEN_SETTLED", stop)
+            calls.clear()
+            bounds = torch.stack(composite_log_bounds(z, log_prob, delta))
+            out[stop] = (bounds, len(calls))
+            if log_prob.shape[-1]:
+                rule = composite_delta_from_epsilon(log_prob, adv, 0.2, z.shape[-1])
+                out[stop] += (rule,)
+        (early, n_early, *rule_early), (fixed, n_fixed, *rule_fixed) = out[True], out[False]
+        torch.testing.assert_close(early, fixed, rtol=1e-10, atol=1e-300)
+        for e, f in zip(rule_early, rule_fixed):
+            torch.testing.assert_close(e, f, rtol=1e-10, atol=0)
+        assert n_early <= n_fixed
+    if delta >= 0.02:  # some root next to a pole did not settle: the safeguards ran
+        assert any(fallbacks)
+    # an ordinary minibatch: a 6-D Gaussian and a 4-way categorical head
+    g = torch.Generator().manual_seed(6)
+    z = torch.randn(64, 6, generator=g, dtype=F64)
+    log_prob = torch.rand(64, 1, generator=g, dtype=F64).mul(0.9).add(0.05).log()
+    monkeypatch.setattr(kl2clip, "STOP_WHEN_SETTLED", True)
+    calls.clear()
+    composite_log_bounds(z, log_prob, min(delta, 0.3))
+    assert len(calls) <= 5, len(calls)
 
 
 def test_joint_bounds_properties():

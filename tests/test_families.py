@@ -17,7 +17,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import ProbabilisticActor, TruncatedNormal, ValueOperator
 
 from tests import reference as ref
-from torchrl_trgppo import KLToClip, TRGClipPPOLoss
+from torchrl_trgppo import KLToClip, TRGClipPPOLoss, kl2clip
 from torchrl_trgppo.bounds import policy_kl, trgppo_log_bounds
 from torchrl_trgppo.families import (
     BetaHead,
@@ -30,6 +30,7 @@ from torchrl_trgppo.families import (
     segment_log_bounds,
     segment_needed_kl,
 )
+from torchrl_trgppo.families import dirichlet as dirichlet_family
 from torchrl_trgppo.kl2clip import composite_log_bounds
 
 F64 = torch.float64
@@ -294,10 +295,15 @@ def test_truncated_normal_auto_delta_and_a_gaussian_head():
     lo, hi = segment_log_bounds(heads(), delta)
     assert (hi[adv > 0] >= log_high - 1e-9).all()
     assert (lo[adv < 0] <= log_low + 1e-9).all()
-    # and the fixed steps reach the converged range
-    for u, v in zip(
-        segment_log_bounds(heads(), 0.05), segment_log_bounds(heads(), 0.05, steps=150)
-    ):
+    # and the fixed steps reach the converged range, every step run as on an accelerator
+    kl2clip.STOP_WHEN_SETTLED = False
+    try:
+        fixed = segment_log_bounds(heads(), 0.05), segment_log_bounds(heads(), 0.05, steps=150)
+    finally:
+        kl2clip.STOP_WHEN_SETTLED = True
+    for u, v in zip(*fixed):
+        torch.testing.assert_close(u, v, rtol=1e-10, atol=1e-12)
+    for u, v in zip(fixed[0], segment_log_bounds(heads(), 0.05)):  # and stopping once settled
         torch.testing.assert_close(u, v, rtol=1e-10, atol=1e-12)
 
 
@@ -546,9 +552,11 @@ def test_a_composite_of_beta_gaussian_and_categorical_heads():
 
 
 @pytest.mark.parametrize("delta", [pytest.param(0.01, marks=pytest.mark.slow), 1.0])
-def test_the_fixed_steps_reach_the_converged_range(delta):
+def test_the_fixed_steps_reach_the_converged_range(monkeypatch, delta):
     """The default steps against 150: six-coordinate Betas and Gammas of random
-    concentrations, both sides (the steps' table in families/segment.py)."""
+    concentrations, both sides (the steps' table in families/segment.py), every step
+    run as on an accelerator."""
+    monkeypatch.setattr(kl2clip, "STOP_WHEN_SETTLED", False)
     g = torch.Generator().manual_seed(3)
     a = torch.exp(torch.randn(256, 6, generator=g, dtype=F64))
     b = torch.exp(torch.randn(256, 6, generator=g, dtype=F64))
@@ -560,6 +568,57 @@ def test_the_fixed_steps_reach_the_converged_range(delta):
         converged = segment_log_bounds([make()], delta, steps=150)
         for u, v in zip(ours, converged):
             torch.testing.assert_close(u, v, rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("delta", [1e-4, 0.05, 1.0])
+def test_stopping_once_settled_gives_the_fixed_steps_values(monkeypatch, delta):
+    """On the CPU the segment solver and the numerical maps under it stop once every
+    root has settled: the same ranges as every fixed step run, to 1e-9 (1e-8 at
+    delta = 1e-4, where the segment KL cancels to delta and rounding leaves the root
+    known to about 4e-10: the fixed steps' last ones bisect in that noise), for Betas with
+    concentrations from 0.05 to 300 and actions next to the support's ends, Gammas of
+    shapes 0.05 to 500, Dirichlets and a Beta + Gamma + categorical composite, in fewer
+    map evaluations. Fails if a root or a map is taken as settled before it is."""
+    torch.manual_seed(7)  # the samples below draw from the global generator
+    g = torch.Generator().manual_seed(7)
+    n = 96
+    a = torch.exp(torch.empty(n, 3, dtype=F64).uniform_(-3, 5.7, generator=g))
+    b = torch.exp(torch.empty(n, 3, dtype=F64).uniform_(-3, 5.7, generator=g))
+    x = D.Beta(a, b).sample().clamp(1e-9, 1 - 1e-9)
+    x[:8] = torch.tensor([1e-9, 1 - 1e-9, 0.5], dtype=F64)
+    k = torch.exp(torch.empty(n, 2, dtype=F64).uniform_(-3, 6.2, generator=g))
+    rate = torch.exp(torch.randn(n, 2, generator=g, dtype=F64))
+    y = D.Gamma(k, rate).sample().clamp_min(1e-12)
+    alpha = torch.exp(torch.randn(n, 4, generator=g, dtype=F64) * 1.5)
+    s = D.Dirichlet(alpha).sample().clamp_min(1e-12)
+    p = torch.rand(n, 3, generator=g, dtype=F64).softmax(-1)
+    taken = torch.randint(3, (n,), generator=g)
+    log_p = p.gather(-1, taken[:, None]).log()
+    makers = [
+        lambda: [BetaHead(a, b, x)],
+        lambda: [GammaHead(k, rate, y)],
+        lambda: [DirichletHead(alpha.unsqueeze(-2), s.log().unsqueeze(-2))],
+        lambda: [BetaHead(a, b, x), GammaHead(k, rate, y), CategoricalHead(log_p)],
+    ]
+    calls = []
+    solve = dirichlet_family.dirichlet_mean_to_natural
+
+    def counted(*args):
+        calls.append(1)
+        return solve(*args)
+
+    monkeypatch.setattr(dirichlet_family, "dirichlet_mean_to_natural", counted)
+    for make in makers:
+        out = {}
+        for stop in (True, False):
+            monkeypatch.setattr(kl2clip, "STOP_WHEN_SETTLED", stop)
+            calls.clear()
+            out[stop] = (torch.stack(segment_log_bounds(make(), delta)), len(calls))
+        rtol = 1e-8 if delta < 1e-3 else 1e-9
+        torch.testing.assert_close(out[True][0], out[False][0], rtol=rtol, atol=1e-12)
+        assert out[True][1] <= out[False][1]
+        if isinstance(make()[0], BetaHead):
+            assert out[True][1] < out[False][1]
 
 
 def test_auto_delta_refuses_a_broken_advantage_by_name():

@@ -13,8 +13,10 @@ followed by PPO's truncation ``l <- min(l, 1-eps)``, ``u <- max(u, 1+eps)``.
 
 Everything here works on log-ratios (``log l``, ``log u``), is batched over any leading
 shape, runs a fixed number of safeguarded Newton steps (no data-dependent loop, no host
-synchronisation) and knows nothing of TorchRL. The derivations are in
-``docs/math.rst``.
+synchronisation) on an accelerator and under ``torch.compile``, stops the composite
+solvers once every root has settled on the CPU, where reading a value waits for nothing
+(:func:`settled`: the fixed count's values to rounding, in a fraction of the ops), and
+knows nothing of TorchRL. The derivations are in ``docs/math.rst``.
 
 Public functions:
 
@@ -945,11 +947,12 @@ def gaussian_delta_from_epsilon(
 # Newton steps of the joint solver by the delta it solves for, as _GAUSSIAN_STEPS: each
 # row brings the log bound within 1e-9 (relative) of the converged one over mixed heads,
 # |z| up to 100 and p down to 1e-12 (tests/test_composite.py::test_composite_steps_table);
-# a tensor delta gets the last row. Its quadratic start is cruder than the Gaussian
-# solver's series: composite policies are not the 64-sample hot path.
+# a tensor delta gets the last row. They run on an accelerator and compiled; on the CPU
+# the solver stops once every root has settled (joint_roots), three or four steps.
 _COMPOSITE_STEPS = ((1e-6, 20), (0.3, 16), (1.0, 20), (_MAX_GAUSSIAN_DELTA, 30))
 # the joint epsilon rule solves once per batch: steps are cheap there
 _COMPOSITE_RULE_STEPS = 40
+LIN_START_FROM = 3.0
 
 
 def _categorical_odds(log_prob: torch.Tensor):
@@ -998,84 +1001,142 @@ class _JointFamily:
             # misses the pole's head and 1 - r is one rounding below 0. Eager the clamp
             # changes nothing
             one_m_r = (c.one - self.r).clamp_min(0.0)
-            self.one_m_r = torch.where(at_pole, torch.zeros_like(self.r), one_m_r)
+            self.log_one_m_r = torch.log(torch.where(at_pole, torch.zeros_like(self.r), one_m_r))
+            # the per-iteration products, formed once
+            self.signed_r = self.sides * self.r
+            self.r_end2 = self.r * self.ends * c.two
+            self.one_m_p_sum = self.one_m_p.sum(-1, keepdim=True)
+        self.signed_ends = signed_ends
 
-    def _parts(self, eta):
-        y, ym = torch.sigmoid(eta), torch.sigmoid(-eta)
-        return y, ym, self.sides * self.ends * y
-
-    def _log_one_plus_x(self, eta, y):
+    def _log_one_plus_x(self, eta, y, log_ym):
         # log(1 + tau a): log1p(r y) above; below log((1 - y) + y (1 - r)), in logs: at
         # the pole's head it is log sigmoid(-eta) ~ -eta, beyond exp's range for eta > 709
-        below = torch.logaddexp(
-            nn.functional.logsigmoid(-eta), nn.functional.logsigmoid(eta) + torch.log(self.one_m_r)
-        )
+        below = torch.logaddexp(log_ym, nn.functional.logsigmoid(eta) + self.log_one_m_r)
         return torch.where(self.upper, torch.log1p(self.r * y), below)
 
     def kl2_and_slope(self, eta):
         """``(2 KL, d 2KL / d eta)``, each ``[2, *batch, 1]``."""
         c = self.c
-        y, ym, t = self._parts(eta)
-        kl2 = slope = torch.zeros_like(t)
+        y = torch.sigmoid(eta)
+        log_ym = nn.functional.logsigmoid(-eta)
+        t = self.signed_ends * y
+        kl2 = slope = 0.0
         if self.has_gauss:
-            g_kl2, g_slope = _gaussian_kl2_and_slope(t, self.z2, c)
-            kl2, slope = kl2 + g_kl2, slope + g_slope * ym  # 2 tau KL' (1 - y)
+            kl2, g_slope = _gaussian_kl2_and_slope(t, self.z2, c)
+            slope = g_slope * torch.exp(log_ym)  # 2 tau KL' (1 - y)
         if self.has_cat:
-            log_opx = self._log_one_plus_x(eta, y)
-            x = self.sides * self.r * y
+            log_opx = self._log_one_plus_x(eta, y, log_ym)
             # log(1 - tau): log sigmoid(-eta) above (tau = y), log1p(end y) below
-            log_omt = torch.where(
-                self.upper, nn.functional.logsigmoid(-eta), torch.log1p(self.ends * y)
-            )
-            term1 = (self.p * (x - log_opx)).sum(-1, keepdim=True)
-            term2 = self.one_m_p.sum(-1, keepdim=True) * (-t - log_omt)
-            kl2 = kl2 + (term1 + term2) * c.two
+            log_omt = torch.where(self.upper, log_ym, torch.log1p(self.ends * y))
+            term1 = (self.p * (self.signed_r * y - log_opx)).sum(-1, keepdim=True)
+            # 2 (term1 + sum(1 - p) (-tau - log(1 - tau)))
+            kl2 = kl2 + (term1 - self.one_m_p_sum * (t + log_omt)) * c.two
             # d KL_h / d eta = a tau s end y (1 - y) / ((1 + x)(1 - tau))
             #                = r end y^2 (1 - y) / ((1 + x)(1 - tau)), in logs
-            log_ym = nn.functional.logsigmoid(-eta)
             ratio = torch.exp(log_ym - log_opx - log_omt)
-            dkl = (self.r * self.ends * ratio).sum(-1, keepdim=True) * (y * y)
-            slope = slope + dkl * c.two
+            slope = slope + (self.r_end2 * ratio).sum(-1, keepdim=True) * (y * y)
         return kl2, slope
 
     def log_ratio(self, eta):
         """The joint log ratio, ``[2, *batch]``."""
-        y, _, t = self._parts(eta)
+        y = torch.sigmoid(eta)
+        t = self.signed_ends * y
         out = torch.zeros_like(t.squeeze(-1))
         if self.has_gauss:
             out = out + _gaussian_family_log_ratio(t.squeeze(-1), self.z2, self.c)
         if self.has_cat:
-            out = out + self._log_one_plus_x(eta, y).sum(-1)
+            out = out + self._log_one_plus_x(eta, y, nn.functional.logsigmoid(-eta)).sum(-1)
         return out
 
 
+# A root has settled when its last Newton step moved it by at most this, relative:
+# the iteration converges quadratically there, so its error falls to about the square,
+# below float64's rounding.
+SETTLED_STEP = 1e-9
+# Set False to run every solver's fixed count on the CPU too (as on an accelerator): the
+# tests of the fixed counts do.
+STOP_WHEN_SETTLED = True
+
+
+def reads_are_free(x: torch.Tensor) -> bool:
+    """Whether reading ``x``'s values on the host waits for nothing: on the CPU torch's
+    ops run in the calling thread. Not while ``torch.compile`` traces (a read would break
+    the graph), nor with :data:`STOP_WHEN_SETTLED` off."""
+    return STOP_WHEN_SETTLED and x.device.type == "cpu" and not torch.compiler.is_compiling()
+
+
+def settled(old: torch.Tensor, new: torch.Tensor, tol: float = SETTLED_STEP) -> bool:
+    """Whether every iterate's last step ``new - old`` is at most ``tol`` relative (one
+    host read; NaN or infinite iterates never settle). Call it only where
+    :func:`reads_are_free`: there the solvers stop once every root has settled, with the
+    values of their fixed counts to rounding in a fraction of the ops; elsewhere they run
+    the fixed counts (no host synchronisation, no data-dependent loop)."""
+    # max(|step| - tol |old|) <= tol: four ops and one read, NaN propagating
+    if not new.numel():
+        return True
+    return bool((new - old).abs().sub_(old.abs(), alpha=tol).amax() <= tol)
+
+
+def _newton_roots(f_and_step, eta: torch.Tensor, steps: int) -> torch.Tensor | None:
+    """Plain Newton steps capped at ``_MAX_ETA_STEP``, until every root has settled;
+    ``None`` if some has not within ``steps`` (the caller then runs the safeguarded
+    :func:`_bracketed_roots` from its own start). Only where :func:`reads_are_free`: a
+    settled iterate is a root of the increasing ``f``, its only one, so the safeguards
+    are needed only for the iterates that do not settle."""
+    for i in range(steps):
+        _, step = f_and_step(eta)
+        new = eta - step.clamp(-_MAX_ETA_STEP, _MAX_ETA_STEP)
+        # from a start within 0.1 the third step is the first that can settle: no read
+        # before it
+        if i >= 2 and settled(eta, new):
+            return new
+        eta = new
+    return None
+
+
 def _bracketed_roots(f_and_step, eta: torch.Tensor, steps: int) -> torch.Tensor:
-    """Roots of an increasing ``f(eta)`` by a fixed number of safeguarded Newton steps.
+    """Roots of an increasing ``f(eta)`` by safeguarded Newton steps: a fixed number,
+    or fewer where :func:`reads_are_free` and every root has settled.
 
     ``f_and_step(eta) -> (f, step)``, ``step`` a Newton step (``eta - step`` the next
-    iterate). Each iteration keeps a bracket (the largest ``eta`` seen with ``f < 0``,
-    the smallest with ``f > 0``); a step that leaves it becomes a bisection, one that is
-    not finite moves by ``_MAX_ETA_STEP`` towards the root while the bracket is open, and
-    a step down is capped at ``max(2 _MAX_ETA_STEP, |eta| / 2)``: from a flat stretch
-    beyond the root a full one would land where KL underflows. Steps up are not capped:
-    next to a categorical pole the root may lie at ``eta ~ 1e7``. Batch-wise, no host
-    synchronisation."""
+    iterate). Each iteration keeps a bracket (the last ``eta`` with ``f < 0``, the last
+    with ``f > 0``: every iterate lies inside the bracket, so these are its ends); a
+    step that leaves it becomes a bisection, one that is not finite moves by
+    ``_MAX_ETA_STEP`` towards the root while the bracket is open, and a step down is
+    capped at ``max(2 _MAX_ETA_STEP, |eta| / 2)``: from a flat stretch beyond the root a
+    full one would land where KL underflows. Steps up are not capped: next to a
+    categorical pole the root may lie at ``eta ~ 1e7``. Batch-wise."""
+    early = reads_are_free(eta)
     low = torch.full_like(eta, -math.inf)
     high = torch.full_like(eta, math.inf)
     for _ in range(steps):
         f, step = f_and_step(eta)
         # past a pole rounding may give NaN: as beyond the root
-        f = torch.where(torch.isnan(f), math.inf, f)
-        low = torch.where(f < 0, torch.maximum(low, eta), low)
-        high = torch.where(f > 0, torch.minimum(high, eta), high)
-        cap = torch.maximum(eta.abs() * 0.5, torch.full_like(eta, 2 * _MAX_ETA_STEP))
-        new = eta - torch.minimum(step, cap)
-        closed = torch.isfinite(low) & torch.isfinite(high)
-        bad = ~torch.isfinite(new) | (new < low) | (new > high)
-        fallback = torch.where(closed, (low + high) * 0.5, eta - torch.sign(f) * _MAX_ETA_STEP)
-        new = torch.where(bad, fallback, new)
-        eta = torch.where(f == 0, eta, new)
+        f = torch.nan_to_num(f, nan=math.inf, posinf=math.inf, neginf=-math.inf)
+        below = f < 0
+        low = torch.where(below, eta, low)
+        high = torch.where(f > 0, eta, high)
+        new = eta - torch.minimum(step, eta.abs().mul(0.5).clamp_min(2 * _MAX_ETA_STEP))
+        inside = (new >= low) & (new <= high) & torch.isfinite(new)
+        mid = (low + high) * 0.5  # not finite while the bracket is open
+        toward = torch.where(below, eta + _MAX_ETA_STEP, eta - _MAX_ETA_STEP)
+        new = torch.where(inside, new, torch.where(torch.isfinite(mid), mid, toward))
+        new = torch.where(f == 0, eta, new)
+        if early and settled(eta, new):
+            return new
+        eta = new
     return eta
+
+
+def joint_roots(f_and_step, eta: torch.Tensor, steps: int, quick_steps: int = 8) -> torch.Tensor:
+    """The roots of :func:`_bracketed_roots`; where :func:`reads_are_free`, plain Newton
+    first (:func:`_newton_roots`, a third of the ops a step), the safeguarded iteration
+    only if some root has not settled in ``quick_steps``."""
+    if reads_are_free(eta):
+        roots = _newton_roots(f_and_step, eta, quick_steps)
+        if roots is not None:
+            return roots
+    return _bracketed_roots(f_and_step, eta, steps)
 
 
 def _composite_ends(z2, a, delta, c: _Constants):
@@ -1093,6 +1154,30 @@ def _composite_ends(z2, a, delta, c: _Constants):
     else:  # only where every head is deterministic (p = 1), whose bounds are 0
         no_pole = torch.where(inv > 0, math.inf, 1.0).to(inv.dtype)
     return _family_ends(torch.minimum(inv.reciprocal(), no_pole), c)
+
+
+def _joint_start(z2, cat, delta, ends, c: _Constants) -> torch.Tensor:
+    """Starting ``eta = logit(|tau| / end)`` of the joint solver: the root of the joint
+    ``2 KL`` to third order, ``c2 tau^2 + c3 tau^3 = 2 delta`` with
+    ``c2 = (d + S4)/2 + sum(a)`` and ``c3 = 2/3 (d - S6 + sum(1 - p) - sum(p a^3))``
+    (``S_k = sum_i z_i^k``; the series of both brackets of :func:`_joint_kl2`), as
+    ``|tau| = q (1 - s c3 q / (2 c2))``, ``q = sqrt(2 delta / c2)``, the correction
+    bounded to ``[1/2, 2]`` and the start to 0.9 of the way to the end where the series
+    does not hold. Within 0.006 of the root over the benchmark's batches, where the
+    second order in ``log(|tau| / end)`` was 3.6 off below: two Newton steps fewer."""
+    d = z2.shape[-1]
+    p, one_m_p, a = cat
+    z4 = z2 * z2
+    c2 = (z4.sum(-1) + d) * 0.5 + a.sum(-1)
+    c3 = (one_m_p.sum(-1) - (p * a * a * a).sum(-1) + d - (z4 * z2).sum(-1)) * (2.0 / 3.0)
+    c2 = c2.clamp_min(c.tiny)
+    q = (delta * c.two / c2).sqrt()
+    # a rare action's a^3 overflows: no correction there
+    corr = (c3 * q / (c2 * c.two)).nan_to_num(nan=0.0).unsqueeze(-1)
+    tq = q.unsqueeze(-1) * (c.one - c.sides.view(2, *([1] * (q.ndim + 1))) * corr).clamp(0.5, 2.0)
+    # a start past an end (the series far outside its range) starts at 0.9 of the way
+    y = (tq / ends).clamp(max=0.9)
+    return torch.log(y) - torch.log1p(-y)
 
 
 def _joint_kl2(t, z2, cat, c: _Constants) -> torch.Tensor:
@@ -1208,16 +1293,14 @@ def composite_log_bounds(
     delta_t, factor = _small_delta(delta_t.expand(batch_shape))
     c = _constants(dtype, zc.device)
     ends, signed_ends = _composite_ends(z2, cat[2], delta_t, c)
-    # the second-order start KL ~ tau^2 (sum(z^4 + 1) / 4 + sum(a) / 2)
-    curvature = (z2 * z2 + c.one).sum(-1) * 0.25 + cat[2].sum(-1) * 0.5
-    log_tq = 0.5 * torch.log(delta_t / curvature.clamp_min(c.tiny))
-    eta = log_tq.unsqueeze(-1) - torch.log(ends)
+    eta = _joint_start(z2, cat, delta_t, ends, c)
     if cat[2].shape[-1]:
         # below, next to a categorical pole, KL ~ p (eta - 1) for the pole's head: its root
         # alone, delta / p + 1, lies right of the joint one; start no left of it
         a_max = cat[2].amax(-1)
         at_pole = ends[0, ..., 0] == a_max.reciprocal()
-        lin = torch.where(at_pole, delta_t * (a_max + c.one) + c.one, -math.inf)
+        lin = delta_t * (a_max + c.one) + c.one
+        lin = torch.where(at_pole & (lin > LIN_START_FROM), lin, -math.inf)
         eta = torch.stack([torch.maximum(eta[0], lin.unsqueeze(-1)), eta[1]])
     delta_k = delta_t.unsqueeze(-1) if delta_t.ndim else delta_t
     log_2delta = torch.log(delta_k * c.two)
@@ -1232,7 +1315,7 @@ def composite_log_bounds(
         f = torch.log(kl2.clamp_min(c.tiny)) - log_2delta
         return f, f / log_slope
 
-    eta = _bracketed_roots(f_and_step, eta, steps)
+    eta = joint_roots(f_and_step, eta, steps)
     log_ratio = factor * family.log_ratio(eta)
     finfo = torch.finfo(out_dtype)
     log_low, log_high = log_ratio.to(out_dtype).unbind(0)
@@ -1312,14 +1395,24 @@ def composite_delta_from_epsilon(
         f = sign * lr - target
         return f, f / (slope * end * y * (c.one - y))
 
-    # start: log r ~ tau (sum(a) + d / 2)
-    tau0 = target / (a.sum(-1) + 0.5 * d).clamp_min(c.tiny)
+    # start: the root of the second-order log r ~ s1 tau + k tau^2, s1 = sum(a) + d/2,
+    # k = (d/2 - sum(a^2)) / 2, written without cancellation (first order where the
+    # quadratic has no root near it)
+    s1 = (a.sum(-1) + 0.5 * d).clamp_min(c.tiny)
+    k = (0.5 * d - (a * a).sum(-1)) * 0.5
+    signed = sign * target
+    disc = (s1 * s1 + 4.0 * k * signed).clamp_min(0.25 * s1 * s1)
+    tau0 = (2.0 * target) / (s1 + disc.sqrt())
     y0 = (tau0 / end).clamp(1e-12, 0.5)
-    eta = _bracketed_roots(f_and_step, torch.log(y0) - torch.log1p(-y0), _COMPOSITE_RULE_STEPS)
+    eta = joint_roots(f_and_step, torch.log(y0) - torch.log1p(-y0), _COMPOSITE_RULE_STEPS)
     tau = sign * end * torch.sigmoid(eta)
-    z2_mode = torch.zeros((*batch, d), dtype=dtype, device=lp.device)
-    kl2 = _joint_kl2(tau.unsqueeze(-1), z2_mode, (p, one_m_p, a), c)
-    kl = 0.5 * kl2.squeeze(-1)
+    # KL there: at z = 0 each Gaussian coordinate's bracket of _joint_kl2 is
+    # (log(1 - tau) + tau / (1 - tau)) / 2; each head's as there
+    log_omt = torch.log1p(-tau)
+    x = tau.unsqueeze(-1) * a
+    kl = (p * _excess(x)).sum(-1) - one_m_p.sum(-1) * (tau + log_omt)
+    if d:
+        kl = kl + (log_omt + tau / (c.one - tau)) * (0.5 * d)
     # above, without Gaussian coordinates the joint ratio cannot pass 1 / prod p
     reachable = ~up | (d > 0) | ((-lp).sum(-1) > target)
     usable = reachable & (adv != 0)

@@ -19,7 +19,8 @@ from __future__ import annotations
 
 import torch
 
-from torchrl_trgppo.families.segment import SegmentPoint
+from torchrl_trgppo.families.segment import MAP_SETTLED_STEP, SegmentPoint
+from torchrl_trgppo.kl2clip import reads_are_free, settled
 
 __all__ = ["BetaHead", "DirichletHead", "dirichlet_mean_to_natural"]
 
@@ -54,13 +55,17 @@ def _fisher_solve(alpha: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
 def dirichlet_mean_to_natural(mu: torch.Tensor, alpha: torch.Tensor, steps: int) -> torch.Tensor:
     """The concentrations whose ``psi(alpha) - psi(alpha_0)`` is ``mu`` (``[K, ...]``, the
     ``K`` concentrations first), by ``steps`` capped Newton steps on ``log alpha`` from
-    ``alpha``."""
+    ``alpha`` (fewer where every one has settled: :func:`~torchrl_trgppo.kl2clip.settled`)."""
     log_alpha = torch.log(alpha)
+    early = reads_are_free(log_alpha)
     for _ in range(steps):
         alpha = torch.exp(log_alpha)
         g = torch.digamma(alpha) - torch.digamma(alpha.sum(0)) - mu
         step = (_fisher_solve(alpha, g) / alpha).clamp(-_MAX_LOG_STEP, _MAX_LOG_STEP)
-        log_alpha = log_alpha - torch.where(torch.isfinite(step), step, 0.0)
+        new = log_alpha - torch.where(torch.isfinite(step), step, 0.0)
+        log_alpha, old = new, log_alpha
+        if early and settled(old, new, MAP_SETTLED_STEP):
+            break
     return torch.exp(log_alpha)
 
 

@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import torch
 
-from torchrl_trgppo.families.segment import SegmentPoint
+from torchrl_trgppo.families.segment import MAP_SETTLED_STEP, SegmentPoint
+from torchrl_trgppo.kl2clip import reads_are_free, settled
 
 __all__ = ["GammaHead", "gamma_shape_from_log_gap"]
 
@@ -28,12 +29,16 @@ def gamma_shape_from_log_gap(c: torch.Tensor, steps: int = _NEWTON_STEPS) -> tor
     steps on ``log k``."""
     k = (3.0 - c + torch.sqrt((c - 3.0) ** 2 + 24.0 * c)) / (12.0 * c)
     log_k = torch.log(k)
+    early = reads_are_free(log_k)
     for _ in range(steps):
         k = torch.exp(log_k)
         g = log_k - torch.digamma(k) - c
         slope = 1.0 - k * torch.polygamma(1, k)  # d g / d log k < 0
         step = (g / slope).clamp(-2.0, 2.0)
-        log_k = log_k - torch.where(torch.isfinite(step), step, 0.0)
+        new = log_k - torch.where(torch.isfinite(step), step, 0.0)
+        log_k, old = new, log_k
+        if early and settled(old, new, MAP_SETTLED_STEP):
+            break
     return torch.exp(log_k)
 
 

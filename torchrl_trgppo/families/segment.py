@@ -33,7 +33,9 @@ with their mean-to-natural maps solved by safeguarded Newton steps.
 
 The solver runs a fixed number of safeguarded Newton steps on ``log KL - log delta`` in
 a variable ``eta`` that maps the real line onto each side's interval (no data-dependent
-loop, no host synchronisation), both sides stacked first.
+loop, no host synchronisation), both sides stacked first; on the CPU, where reading a
+value waits for nothing (``kl2clip.reads_are_free``), it and the numerical maps stop
+once every iterate has settled (``MAP_SETTLED_STEP``).
 """
 
 from __future__ import annotations
@@ -42,6 +44,16 @@ import math
 from typing import NamedTuple, Protocol
 
 import torch
+
+from torchrl_trgppo.kl2clip import reads_are_free, settled
+
+# Where reads are free (kl2clip.reads_are_free) the segment solver and the numerical
+# families' maps stop once every iterate's last step is at most this, relative: tighter
+# than the closed-form solvers' kl2clip.SETTLED_STEP, because a map warm-started from
+# the last call's solution and a segment KL that cancels to delta out of terms of order
+# 1 converge more slowly than quadratically at small delta (1e-9 left 2e-9 relative on a
+# Beta's bounds at delta = 1e-4, against 4e-11 between 24 and 150 fixed steps)
+MAP_SETTLED_STEP = 1e-12
 
 __all__ = [
     "SegmentHead",
@@ -167,6 +179,7 @@ def _solve(heads, f_of, eta, upper, steps: int, end):
     for head in heads:  # a numerical family's map takes its far steps again
         if hasattr(head, "restart"):
             head.restart()
+    early = reads_are_free(eta)
     for _ in range(steps):
         t, omt, dt = _t_of_eta(eta, upper, end)
         point = segment_point(heads, t, omt)
@@ -178,7 +191,10 @@ def _solve(heads, f_of, eta, upper, steps: int, end):
         new = eta - f / (slope * dt)
         bad = ~torch.isfinite(new) | (new < low) | (new > high)
         new = torch.where(bad, _bisect(low, high, upper, end), new)
-        eta = torch.where(f == 0, eta, new)
+        new = torch.where(f == 0, eta, new)
+        eta, old = new, eta
+        if early and settled(old, new, MAP_SETTLED_STEP):
+            break
     # the last iterate where it is inside, else the bracket's inner end (KL < delta)
     t, omt, _ = _t_of_eta(eta, upper, end)
     point = segment_point(heads, t, omt)

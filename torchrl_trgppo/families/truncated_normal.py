@@ -38,7 +38,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from torchrl_trgppo.families.segment import SegmentPoint
+from torchrl_trgppo.families.segment import MAP_SETTLED_STEP, SegmentPoint
+from torchrl_trgppo.kl2clip import reads_are_free, settled
 
 __all__ = [
     "TruncatedNormalHead",
@@ -168,17 +169,23 @@ def _tilted_uniform(m1, low, high, theta1, steps: int):
     # the mean saturates at the support's ends: a step capped in units of the support's
     # width keeps a far start from overshooting
     cap = 20.0 / (high - low)
+    early = reads_are_free(theta1)
     for _ in range(steps):
         mom = tilted_uniform_moments(theta1, low, high)
         step = (m1 - mom.m1) / mom.c11
-        theta1 = theta1 + torch.where(torch.isfinite(step), step.clamp(-cap, cap), 0.0)
+        new = theta1 + torch.where(torch.isfinite(step), step.clamp(-cap, cap), 0.0)
+        theta1, old = new, theta1
+        if early and settled(old, new, MAP_SETTLED_STEP):
+            break
     return theta1, tilted_uniform_moments(theta1, low, high)
 
 
 def _truncated_normal(m1, m2, low, high, theta1, theta2, steps: int):
     """The natural parameters (``theta2 < 0``) whose mean parameters are ``(m1, m2)``, by
     ``steps`` Newton steps from ``(theta1, theta2)`` (the Jacobian is the covariance), a
-    step that would make ``theta2`` non-negative shortened to divide it by ``e^2``."""
+    step that would make ``theta2`` non-negative shortened to divide it by ``e^2``; fewer
+    steps where every one has settled (:func:`~torchrl_trgppo.kl2clip.settled`)."""
+    early = reads_are_free(theta1)
     for _ in range(steps):
         mom = truncated_normal_moments(theta1, theta2, low, high)
         r1, r2 = m1 - mom.m1, m2 - mom.m2
@@ -191,8 +198,13 @@ def _truncated_normal(m1, m2, low, high, theta1, theta2, steps: int):
         gamma = torch.where(s2 > rise, rise / s2, gamma)
         gamma = torch.where(s2 < fall, fall / s2, gamma)
         ok = torch.isfinite(s1) & torch.isfinite(s2)
-        theta1 = torch.where(ok, theta1 + gamma * s1, theta1)
-        theta2 = torch.where(ok, theta2 + gamma * s2, theta2)
+        new1 = torch.where(ok, theta1 + gamma * s1, theta1)
+        new2 = torch.where(ok, theta2 + gamma * s2, theta2)
+        done = early and settled(theta1, new1, MAP_SETTLED_STEP)
+        done = done and settled(theta2, new2, MAP_SETTLED_STEP)
+        theta1, theta2 = new1, new2
+        if done:
+            break
     return theta1, theta2, truncated_normal_moments(theta1, theta2, low, high)
 
 
