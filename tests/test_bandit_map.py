@@ -102,3 +102,34 @@ def test_csv_columns_and_bad_settings(tmp_path):
         M.run_map("ternary")
     with pytest.raises(ValueError, match="actions_per_iteration"):
         M.run_map("discrete", actions_per_iteration=(0,))
+
+
+def test_the_csv_reads_back_and_redraws_one_figure_per_bandit_and_baseline(tmp_path):
+    """write_csv then read_csv gives the rows back, types and all (up to the CSV's four
+    decimals); redraw writes one figure per bandit and baseline setting, two panels a
+    row (8 inches wide at 110 dpi), a row per initial policy."""
+    from PIL import Image
+
+    rows = small("discrete", inits=("uniform", "suboptimal"), baselines=(False, True),
+                 iterations=10, seeds=4)  # fmt: skip
+    rows += small("continuous", inits=("below",), iterations=10, seeds=4)
+    M.write_csv(rows, tmp_path / "sensitivity.csv")
+    back = M.read_csv(tmp_path / "sensitivity.csv")
+    assert len(back) == len(rows)
+    for got, want in zip(back, rows):
+        for key in M.CSV_FIELDS:
+            if isinstance(want[key], float):
+                assert got[key] == pytest.approx(want[key], abs=5e-5), key
+            else:
+                assert got[key] == want[key] and type(got[key]) is type(want[key]), key
+    paths = M.redraw(tmp_path)
+    names = sorted(p.name for p in paths)
+    assert names == sorted([
+        M.map_figure_name("discrete", False), M.map_figure_name("discrete", True),
+        M.map_figure_name("continuous", False),
+    ])  # fmt: skip
+    for path in paths:
+        width, height = Image.open(path).size
+        assert width == 880
+        inits = 2 if "discrete" in path.name else 1
+        assert height == round(110 * (0.4 + 3.4 * inits))

@@ -402,11 +402,17 @@ def _map_section(m: dict) -> list[str]:
         "draft). A seed is trapped when the optimal arm is not strictly the most probable "
         "(discrete) or the mean is outside (2.5, 5) (continuous) at the end; with a "
         "baseline and one action per iteration the advantage is 0 and nothing moves. One "
-        "row per cell in `sensitivity.csv`; `sensitivity_discrete.png` and "
-        "`sensitivity_continuous.png` show PPO's trap rate and PPO's minus TRGPPO's.",
+        "row per cell in `sensitivity.csv`; one figure per bandit and baseline setting "
+        "(`sensitivity_{bandit}_{no_baseline,baseline}.png`, redrawn from the CSV by "
+        "`python -m torchrl_trgppo.experiments.bandit_map RUN_DIR`) shows PPO's trap rate "
+        "and PPO's minus TRGPPO's, a row per initial policy.",
         "",
-        "![discrete map](sensitivity_discrete.png)",
-        "![continuous map](sensitivity_continuous.png)",
+        *(
+            f"![{problem} map, {'baseline' if b else 'no baseline'}]"
+            f"({'sensitivity_' + problem + ('_baseline' if b else '_no_baseline')}.png)"
+            for problem in ("discrete", "continuous")
+            for b in (False, True)
+        ),
         "",
         f"Cells where PPO is trapped on at least 20% of the seeds ({len(m['trapped_cells'])}; "
         "without the degenerate one-action-with-baseline cells), with the other algorithms' "

@@ -40,7 +40,10 @@ __all__ = [
     "CONTINUOUS_INITS",
     "CSV_FIELDS",
     "DISCRETE_INITS",
-    "plot_map",
+    "map_figure_name",
+    "plot_maps",
+    "read_csv",
+    "redraw",
     "run_map",
     "trapped_cells",
     "write_csv",
@@ -321,11 +324,37 @@ def trapped_cells(rows: list[dict], threshold: float = 0.2) -> list[dict]:
     return out
 
 
-def plot_map(rows: list[dict], out_png, problem: str) -> None:
-    """PPO's trap rate and PPO minus TRGPPO (delta from eps) per cell, as heatmaps.
+def read_csv(path) -> list[dict]:
+    """The rows :func:`write_csv` wrote, with their types back (to redraw the figures
+    without running the map again)."""
+    ints, floats = ("actions_per_iteration", "epochs", "seeds"), ("lr", "trap_rate", "ci_low",
+                                                                   "ci_high")  # fmt: skip
+    rows = []
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            row = dict(r)
+            for k in ints:
+                row[k] = int(row[k])
+            for k in floats:
+                row[k] = float(row[k])
+            row["baseline"] = row["baseline"] == "True"
+            rows.append(row)
+    return rows
 
-    One panel per (baseline, initial policy); inside, actions per iteration across and
-    step size x epochs down. Red: TRGPPO trapped less often than PPO.
+
+def map_figure_name(problem: str, baseline: bool) -> str:
+    """The file of one map figure: one per bandit and baseline setting."""
+    return f"sensitivity_{problem}_{'baseline' if baseline else 'no_baseline'}.png"
+
+
+def plot_maps(rows: list[dict], out_dir, problem: str) -> list[Path]:
+    """PPO's trap rate and PPO minus TRGPPO (delta from eps) per cell, as heatmaps: one
+    figure per baseline setting (:func:`map_figure_name`), written into ``out_dir``.
+
+    A figure has a row per initial policy and two panels a row (PPO's trap rate, then
+    PPO's minus TRGPPO's); inside a panel, actions per iteration across and step size x
+    epochs down. Red: TRGPPO trapped less often than PPO. Drawn to be read at a page's
+    width: 8 inches at 110 dpi, labels of 8 points and more.
     """
     import matplotlib
 
@@ -339,9 +368,10 @@ def plot_map(rows: list[dict], out_png, problem: str) -> None:
     eps_list = sorted({r["epochs"] for r in rows})
     ys = list(itertools.product(lrs, eps_list))
     index = {(_setting(r), r["algo"], r["delta"]): r["trap_rate"] for r in rows}
-    fig, axes = plt.subplots(2, 2 * len(inits), figsize=(3.1 * 2 * len(inits), 7.2),
-                             dpi=100, squeeze=False)  # fmt: skip
-    for bi, baseline in enumerate((False, True)):
+    written = []
+    for baseline in sorted({r["baseline"] for r in rows}):
+        fig, axes = plt.subplots(len(inits), 2, figsize=(8.0, 0.4 + 3.4 * len(inits)),
+                                 dpi=110, squeeze=False)  # fmt: skip
         for ii, init in enumerate(inits):
             ppo = torch.full((len(ys), len(acts)), math.nan)
             diff = torch.full_like(ppo, math.nan)
@@ -355,31 +385,60 @@ def plot_map(rows: list[dict], out_png, problem: str) -> None:
                 (ppo, "viridis", 0.0, "PPO trap rate"),
                 (diff, "RdBu_r", -1.0, "PPO - TRGPPO"),
             )):  # fmt: skip
-                ax = axes[bi][2 * ii + k]
+                ax = axes[ii][k]
                 im = ax.imshow(data.numpy(), cmap=cmap, vmin=vmin, vmax=1.0, aspect="auto")
                 for (yi, xi), v in zip(itertools.product(range(len(ys)), range(len(acts))),
                                        data.flatten().tolist()):  # fmt: skip
                     if not math.isnan(v):
-                        ax.text(xi, yi, f"{v:.2f}", ha="center", va="center", fontsize=6)
-                ax.set_xticks(range(len(acts)), [str(a) for a in acts], fontsize=7)
+                        # dark text on the light cells, light on the dark ones
+                        light = (v > 0.5) if k == 0 else (abs(v) < 0.5)
+                        ax.text(xi, yi, f"{v:.2f}", ha="center", va="center", fontsize=8,
+                                color="black" if light else "white")  # fmt: skip
+                ax.set_xticks(range(len(acts)), [str(a) for a in acts], fontsize=8)
                 ax.set_yticks(range(len(ys)), [f"lr {lr}, {ep} ep" for lr, ep in ys],
-                              fontsize=6)  # fmt: skip
-                ax.set_title(f"{title}\ninit {init}, baseline {baseline}", fontsize=8)
-                ax.set_xlabel("actions per iteration", fontsize=7)
-                fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
-    fig.suptitle(f"{problem} bandit: where PPO is trapped, and TRGPPO's difference", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(out_png)
-    plt.close(fig)
+                              fontsize=8)  # fmt: skip
+                ax.set_title(f"{title}, init {init}", fontsize=9)
+                ax.set_xlabel("actions per iteration", fontsize=8)
+                bar = fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+                bar.ax.tick_params(labelsize=8)
+        with_or_not = "with the batch-mean baseline" if baseline else "no baseline"
+        fig.suptitle(f"{problem} bandit, {with_or_not}: where PPO is trapped, and "
+                     f"TRGPPO's difference", fontsize=10)  # fmt: skip
+        fig.tight_layout()
+        path = Path(out_dir) / map_figure_name(problem, baseline)
+        fig.savefig(path)
+        plt.close(fig)
+        written.append(path)
+    return written
 
 
 def main(out_dir="results/bandit", seeds: int = 100, iterations: int = 300) -> list[dict]:
-    """Both maps: ``sensitivity.csv`` and one heatmap PNG per bandit in ``out_dir``."""
+    """Both maps: ``sensitivity.csv`` and the heatmap figures (:func:`plot_maps`) in
+    ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
     for problem in ("discrete", "continuous"):
         rows += run_map(problem, seeds=seeds, iterations=iterations)
-        plot_map(rows, out / f"sensitivity_{problem}.png", problem)
+        plot_maps(rows, out, problem)
     write_csv(rows, out / "sensitivity.csv")
     return rows
+
+
+def redraw(out_dir) -> list[Path]:
+    """The map's figures again from ``out_dir/sensitivity.csv`` (no run)."""
+    rows = read_csv(Path(out_dir) / "sensitivity.csv")
+    return [p for problem in dict.fromkeys(r["bandit"] for r in rows)
+            for p in plot_maps(rows, out_dir, problem)]  # fmt: skip
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(
+        description="Redraw the bandit sensitivity map's figures from a run folder's "
+        "sensitivity.csv (python examples/bandit.py writes both)."
+    )
+    parser.add_argument("run_dir", help="the folder holding sensitivity.csv")
+    for path in redraw(parser.parse_args().run_dir):
+        print(f"wrote {path}")

@@ -254,7 +254,7 @@ def run_bandits(cfg) -> dict:
             seeds=int(m.seeds),
             iterations=int(m.iterations),
         )
-        bandit_map.plot_map(rows, out_dir / f"sensitivity_{problem}.png", problem)
+        bandit_map.plot_maps(rows, out_dir, problem)
         print(f"{problem:10s} sensitivity map: {sum(r['bandit'] == problem for r in rows)} "
               f"cells", flush=True)  # fmt: skip
     bandit_map.write_csv(rows, out_dir / "sensitivity.csv")
