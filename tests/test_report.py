@@ -138,6 +138,12 @@ def test_report_reads_protocols_apart(tmp_path):
     assert "| paper | hopper | ppo | 1 |" in table and "Paper-style" in table
     with open(out / "summary.csv") as f:
         assert {r["protocol"] for r in csv.DictReader(f)} == {"modern", "paper"}
+    # the report's console ending, in words: the runs by protocol, task and algorithm
+    lines = report.report_lines(runs, out, 1.5)
+    assert lines[0] == "report: 2 runs read in 1.5 s"
+    assert any(l.split() == ["modern", "hopper", "ppo", "(1", "seed)"] for l in lines)
+    assert any(l.split() == ["paper", "hopper", "ppo", "(1", "seed)"] for l in lines)
+    assert str(out) in lines[-1] and "|" not in "".join(lines)
 
 
 def test_a_cells_intervals_depend_on_its_own_runs_only():

@@ -392,10 +392,13 @@ def test_bad_configuration_from_the_command_line(tmp_path):
 
 @pytest.mark.slow  # a process each, ~7 s of imports
 def test_unknown_options_from_the_command_line(tmp_path):
+    # refused at Hydra's composition: exit status 2, as the app's own refusals
     out = run_cli(tmp_path / "y", "env=pacman", timeout=60)
-    assert out.returncode != 0 and "env" in out.stderr and "pacman" in out.stderr
+    assert out.returncode == 2 and "env" in out.stderr and "pacman" in out.stderr
     out = run_cli(tmp_path / "z", "algo=sac", timeout=60)
-    assert out.returncode != 0 and "algo" in out.stderr
+    assert out.returncode == 2 and "algo" in out.stderr
+    out = run_cli(tmp_path / "w", "ppo.lr=abc", timeout=60)
+    assert out.returncode == 2 and "ppo.lr" in out.stderr
 
 
 def test_protocol_paper_settings_compose():

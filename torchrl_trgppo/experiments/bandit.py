@@ -49,6 +49,7 @@ __all__ = [
     "run_continuous",
     "run_discrete",
     "summarize_run",
+    "summary_lines",
     "wilson_interval",
     "write_readme",
 ]
@@ -307,6 +308,40 @@ def summarize_run(out: dict) -> dict:
         "final_expected_reward_mean": final.mean().item(),
         "final_expected_reward_std": final.std().item(),
     }
+
+
+def summary_lines(summary: dict, out_dir, seconds: float) -> list[str]:
+    """The bandit app's last lines, in words: each bandit's trap rates with their 95%
+    intervals, Example 1's last exploration measure, the map's count of cells where PPO
+    is trapped (and in how many of them TRGPPO is not), the wall time and what was
+    written where (the numbers are in ``summary.json``)."""
+    s = summary["settings"]
+
+    def rate(r):
+        lo, hi = r["trap_rate_ci95"]
+        return f"{r['trap_rate']:.2f} [{lo:.2f}, {hi:.2f}]"
+
+    lines = [f"bandits: {s['seeds']} seeds, {s['iterations']} iterations, {s['batch']} "
+             f"actions per iteration, {s['epochs']} Adam steps of {s['lr']}, delta "
+             f"{s['delta']}; trap rate [95% interval]:"]  # fmt: skip
+    for problem in ("discrete", "continuous"):
+        results = summary.get(problem, {})
+        parts = [f"{name.replace('_delta', ' delta=')} {rate(r)}" for name, r in results.items()]
+        lines.append(f"  {problem:10s} " + ", ".join(parts))
+    ex = summary.get("example1")
+    if ex:
+        last = len(ex["ppo"]) - 1
+        lines.append(f"  Example 1: Delta_{last} PPO {ex['ppo'][-1]:.3f}, TRGPPO "
+                     f"{ex['trgppo'][-1]:.3f}")  # fmt: skip
+    cells = summary.get("map", {}).get("trapped_cells")
+    if cells is not None:
+        escaped = sum(c.get("trgppo (auto)", 1.0) < 0.2 for c in cells)
+        lines.append(f"  sensitivity map: PPO trapped on at least 20% of the seeds in "
+                     f"{len(cells)} cells; TRGPPO (delta from eps) below 20% in {escaped} "
+                     f"of them")  # fmt: skip
+    lines.append(f"  wall time {seconds / 60:.1f} min")
+    lines.append(f"  wrote summary.json, README.md, sensitivity.csv and the figures to {out_dir}")
+    return lines
 
 
 def plot_curves(curves: dict, out_png, title: str) -> None:

@@ -13,6 +13,7 @@ import multiprocessing
 import os
 import sys
 import threading
+import time
 import warnings
 from pathlib import Path
 
@@ -106,6 +107,11 @@ def _show_warnings(caught) -> None:
             warnings.showwarning(w.message, w.category, w.filename, w.lineno)
 
 
+#: whether Hydra reached the app's task function: a failure before it (an override or a
+#: type Hydra's composition refuses) is a refused configuration, exit status 2, not 1
+TASK = {"started": False}
+
+
 def train(cfg) -> dict:
     """Run one training job in Hydra's output directory; print its end in words
     (:func:`~torchrl_trgppo.experiments.metrics.summary_lines`; ``print_json=true`` prints
@@ -123,6 +129,7 @@ def train(cfg) -> dict:
     from torchrl_trgppo.experiments.run_lock import RunFolderBusy, lock_run_folder
     from torchrl_trgppo.experiments.trainer import ConfigError, Trainer
 
+    TASK["started"] = True
     run_dir = HydraConfig.get().runtime.output_dir
     caught = []
     try:
@@ -179,6 +186,8 @@ def exit_after(main) -> None:
         status = 0
     except SystemExit as stop:
         status = stop.code
+    if status == 1 and not TASK["started"]:  # Hydra refused the configuration and said why
+        status = 2
     main_thread = threading.main_thread()
     joined = [t for t in threading.enumerate() if t is not main_thread and not t.daemon]
     if joined or multiprocessing.active_children():
@@ -205,15 +214,17 @@ def run_bandits(cfg) -> dict:
     from hydra.core.hydra_config import HydraConfig
 
     from torchrl_trgppo.experiments import bandit, bandit_map
+    from torchrl_trgppo.experiments.config import ConfigError, validate_bandit_config
 
+    TASK["started"] = True
+    try:
+        validate_bandit_config(cfg)
+    except ConfigError as err:
+        print(f"configuration error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    start = time.perf_counter()
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    for name in ("seeds", "iterations", "batch", "epochs"):
-        if int(cfg[name]) <= 0:
-            print(
-                f"configuration error: {name} must be positive, got {cfg[name]}.", file=sys.stderr
-            )
-            raise SystemExit(2)
     common = {
         "seeds": int(cfg.seeds),
         "iterations": int(cfg.iterations),
@@ -262,7 +273,7 @@ def run_bandits(cfg) -> dict:
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     overrides = " ".join(HydraConfig.get().overrides.task)
     bandit.write_readme(summary, out_dir / "README.md", f"python examples/bandit.py {overrides}")
-    print(f"wrote {out_dir / 'summary.json'}")
+    print("\n".join(bandit.summary_lines(summary, out_dir, time.perf_counter() - start)))
     return summary
 
 
@@ -270,7 +281,9 @@ def bandit_main() -> None:
     import hydra
 
     register_resolvers()
-    hydra.main(config_path=CONFIG_DIR, config_name="bandit", version_base=None)(run_bandits)()
+    exit_after(
+        hydra.main(config_path=CONFIG_DIR, config_name="bandit", version_base=None)(run_bandits)
+    )
 
 
 if __name__ == "__main__":

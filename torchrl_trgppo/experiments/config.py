@@ -36,6 +36,7 @@ __all__ = [
     "register_resolvers",
     "run_configuration",
     "seed_dir",
+    "validate_bandit_config",
     "validate_config",
 ]
 
@@ -506,3 +507,57 @@ def bounds_settings(algo, discrete: bool) -> dict:
         elif out["truncate"] is None:
             out["truncate"] = True  # the paper's text; `method` is for Gaussians only
     return out
+
+
+def validate_bandit_config(cfg) -> None:
+    """Check every setting of the bandit app (``configs/bandit.yaml``, schema
+    ``BanditConfig``) by name before any run: unknown keys (Hydra's ``+`` included),
+    positive counts, a positive finite step size, ``delta`` ``"auto"`` or a number in the
+    discrete and one-dimensional Gaussian bounds' range, and the map's lists non-empty with
+    each entry valid."""
+    from torchrl_trgppo.kl2clip import max_gaussian_delta
+
+    _check_known_keys(cfg)
+    top = max_gaussian_delta("exact", 1)
+
+    def count(path, v):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(f"{path} must be a positive integer, got {v!r}.")
+
+    def step_size(path, v):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < math.inf:
+            raise ConfigError(f"{path} must be a positive finite number, got {v!r}.")
+
+    def a_delta(path, v, auto=True):
+        if auto and v == "auto":
+            return
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v <= top:
+            rule = "'auto' or " if auto else ""
+            raise ConfigError(f"{path} must be {rule}a number in (0, {top}], got {v!r}.")
+
+    def a_list(path, v, check):
+        if isinstance(v, (str, bytes)) or not hasattr(v, "__len__") or not len(v):
+            raise ConfigError(f"{path} must be a non-empty list, got {v!r}.")
+        for i, item in enumerate(v):
+            check(f"{path}[{i}]", item)
+
+    for name in ("seeds", "iterations", "batch", "epochs", "example1_steps"):
+        count(name, cfg[name])
+    step_size("lr", cfg.lr)
+    if not isinstance(cfg.baseline, bool):
+        raise ConfigError(f"baseline must be true or false, got {cfg.baseline!r}.")
+    a_delta("delta", cfg.delta)
+    for i, d in enumerate(cfg.fixed_deltas):  # may be empty: no fixed-delta runs
+        a_delta(f"fixed_deltas[{i}]", d, auto=False)
+    m = cfg.map
+    count("map.seeds", m.seeds)
+    count("map.iterations", m.iterations)
+    a_list("map.actions_per_iteration", m.actions_per_iteration, count)
+    a_list("map.lrs", m.lrs, step_size)
+    a_list("map.epochs", m.epochs, count)
+
+    def a_bool(path, v):
+        if not isinstance(v, bool):
+            raise ConfigError(f"{path} must be true or false, got {v!r}.")
+
+    a_list("map.baselines", m.baselines, a_bool)

@@ -36,6 +36,7 @@ __all__ = [
     "make_gym_env",
     "normalization_state",
     "share_normalization",
+    "without_settotalmass_warning",
 ]
 
 
@@ -395,10 +396,15 @@ _SETTOTALMASS = "compiler attribute 'settotalmass' is deprecated"
 
 
 @contextlib.contextmanager
-def _without_settotalmass_warning():
-    # while gymnasium compiles a MuJoCo model: that one warning dropped, any other
-    # printed as MuJoCo prints it
-    import mujoco
+def without_settotalmass_warning():
+    """While gymnasium compiles a MuJoCo model: MuJoCo's ``settotalmass`` deprecation
+    warning dropped (the fix belongs to gymnasium's XML), any other printed as MuJoCo
+    prints it; nothing where MuJoCo is not installed."""
+    try:
+        import mujoco
+    except ImportError:
+        yield
+        return
 
     previous = mujoco.get_mju_user_warning()
 
@@ -433,7 +439,7 @@ def make_gym_env(spec: EnvSpec, seed: int) -> gym.Env:
         env = _SignReward(env)
     else:
         quiet = (
-            _without_settotalmass_warning() if spec.kind == "mujoco" else contextlib.nullcontext()
+            without_settotalmass_warning() if spec.kind == "mujoco" else contextlib.nullcontext()
         )
         with quiet:
             env = gym.make(spec.id, disable_env_checker=True)

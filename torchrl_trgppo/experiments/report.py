@@ -29,6 +29,7 @@ import argparse
 import csv
 import json
 import math
+import time
 import warnings
 from pathlib import Path
 
@@ -612,6 +613,26 @@ def _env_ids() -> dict[str, str]:
     }
 
 
+def report_lines(runs: list[dict], out_dir, seconds: float) -> list[str]:
+    """The report's last lines, in words: the runs it read, by protocol, task and
+    algorithm (with their seed counts), and what it wrote where (the numbers are in
+    ``table.md``, ``summary.csv`` and ``statistics.json``)."""
+    by = {}
+    for r in runs:
+        by.setdefault(r.get("protocol", "modern"), {}).setdefault(r["env"], {}).setdefault(
+            r["algo"], set()).add(r["seed"])  # fmt: skip
+    lines = [f"report: {len(runs)} runs read in {seconds:.1f} s"]
+    for protocol, envs in by.items():
+        for env, algos in envs.items():
+            parts = ", ".join(f"{algo} ({len(seeds)} seed{'s' * (len(seeds) != 1)})"
+                              for algo, seeds in algos.items())  # fmt: skip
+            lines.append(f"  {protocol:7s} {env:12s} {parts}")
+    figures = len(list(Path(out_dir).glob("*.png")))
+    lines.append(f"  wrote table.md, summary.csv, statistics.json, README.md and {figures} "
+                 f"figures to {out_dir}")  # fmt: skip
+    return lines
+
+
 def statistics_table(stats: dict) -> str:
     """``statistics.json`` as markdown: IQM and mean with 95% CIs, P(improvement over PPO)."""
 
@@ -691,10 +712,15 @@ def main(argv=None):
         help="the commands that made the runs, written into README.md (default: "
         "OUT_DIR/COMMANDS.sh if it exists, else the MuJoCo sweep's)",
     )
+    parser.add_argument(
+        "--print-table", action="store_true", help="also print table.md (Markdown) to stdout"
+    )
     args = parser.parse_args(argv)
+    start = time.perf_counter()
     runs = report(args.runs_dir, args.out_dir, args.copy_metrics, args.command)
-    print((Path(args.out_dir) / "table.md").read_text())
-    print(f"{len(runs)} runs")
+    if args.print_table:
+        print((Path(args.out_dir) / "table.md").read_text())
+    print("\n".join(report_lines(runs, args.out_dir, time.perf_counter() - start)))
 
 
 if __name__ == "__main__":

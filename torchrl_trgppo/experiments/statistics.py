@@ -16,8 +16,10 @@ runs into its score matrices (runs x tasks).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import warnings
 import zlib
 from pathlib import Path
 
@@ -37,7 +39,10 @@ def random_policy_return(env_id: str, episodes: int = 20, seed: int = 0) -> floa
     """Mean raw return of a uniform random policy on ``env_id`` (the normalisation's 0)."""
     import gymnasium as gym
 
-    env = gym.make(env_id)
+    from torchrl_trgppo.experiments.envs import without_settotalmass_warning
+
+    with without_settotalmass_warning():
+        env = gym.make(env_id)
     env.action_space.seed(seed)
     total = []
     for k in range(episodes):
@@ -87,9 +92,26 @@ def estimates(cell: tuple, *args, **kwargs):
     saved = np.random.get_state()  # noqa: NPY002 (rliable reads the legacy global one)
     np.random.seed(seed)  # noqa: NPY002
     try:
-        return rly.get_interval_estimates(*args, random_state=np.random.RandomState(seed), **kwargs)
+        with quiet_arch():
+            return rly.get_interval_estimates(
+                *args, random_state=np.random.RandomState(seed), **kwargs
+            )
     finally:
         np.random.set_state(saved)  # noqa: NPY002
+
+
+@contextlib.contextmanager
+def quiet_arch():
+    """arch 7's ``FutureWarning`` that ``random_state`` is deprecated, dropped: rliable
+    1.2.0 (the last release) passes it to arch's bootstrap on every interval, and arch 8,
+    which drops it, changed the API rliable calls (hence ``arch>=7,<8``); the fix is
+    rliable's. Any other warning passes."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings(
+            "ignore", message="random_state is deprecated", category=FutureWarning,
+            module="arch",
+        )  # fmt: skip
+        yield
 
 
 def _interval(point, ci, reps_note=None) -> list[float]:
@@ -254,7 +276,8 @@ def plot_statistics(stats: dict, out: Path) -> list[Path]:
             saved = np.random.get_state()  # noqa: NPY002
             np.random.seed(zlib.crc32(f"profile/{protocol}".encode()))  # noqa: NPY002
             try:
-                profiles, cis = rly.create_performance_profile(matrices, taus, reps=500)
+                with quiet_arch():
+                    profiles, cis = rly.create_performance_profile(matrices, taus, reps=500)
             finally:
                 np.random.set_state(saved)  # noqa: NPY002
             fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
