@@ -175,3 +175,82 @@ def test_a_log_prob_above_zero_is_named():
     action = torch.tensor([0, 1, 2])
     with pytest.raises(ValueError, match=r"log_prob must be a log-probability \(<= 0\)"):
         trgppo_log_bounds(dist, action, lp, "auto", 0.2, advantage=adv)
+
+
+def test_seed_dims_must_leave_a_dimension_of_samples():
+    """seed_dims as large as the batch's dimensions is refused by name (each run would be
+    one sample, or none), by the loss and KLToClip alike."""
+    actor = gaussian_actor()
+    td = batch(actor)
+    for make in (lambda: TRGClipPPOLoss(actor, critic(), seed_dims=1),
+                 lambda: KLToClip(actor, seed_dims=1)):  # fmt: skip
+        with pytest.raises(ValueError, match=r"seed_dims=1.*batch has shape \(\d+,\)"):
+            make()(td.clone())
+
+
+def test_a_delta_tensor_may_broadcast_but_not_change_the_bounds_shape():
+    """A delta per sample or one delta works; one that would broadcast the bounds into
+    another shape ([B, 1] against [B]) or not broadcast at all is refused by name."""
+    actor = gaussian_actor()
+    td = batch(actor)
+    n = td.batch_size[0]
+    one = KLToClip(actor, delta=0.05)(td.clone())["clip_log_high"]
+    per_sample = KLToClip(actor, delta=torch.full((n,), 0.05))(td.clone())["clip_log_high"]
+    torch.testing.assert_close(per_sample, one)
+    for shape in ((n, 1), (2,)):
+        with pytest.raises(ValueError, match=r"delta tensor of shape .* does not broadcast"):
+            KLToClip(actor, delta=torch.full(shape, 0.05))(td.clone())
+
+
+def test_an_empty_batch_through_the_loss_is_refused_by_name():
+    """ClipPPOLoss's own log-probability of an empty batch fails inside torch; the loss
+    says what it got instead (KLToClip gives empty bounds: test_empty_batches_give_empty_bounds)."""
+    actor = gaussian_actor()
+    with pytest.raises(ValueError, match=r"empty batch \(batch size \(0,\)\)"):
+        TRGClipPPOLoss(actor, critic())(batch(actor)[:0])
+
+
+def test_a_one_hot_policy_refuses_index_actions():
+    """A OneHotCategorical policy handed index actions is refused by name, not given the
+    bounds of a log-probability the loss would then read against the wrong shape."""
+    actor = categorical_actor()
+    td = batch(actor)
+    td["action"] = td["action"].argmax(-1)
+    with pytest.raises(ValueError, match=r"OneHotCategorical policy's action must be one-hot"):
+        KLToClip(actor)(td)
+
+
+def test_an_annealed_tensor_epsilon_is_checked_where_it_is_used():
+    """A tensor clip_epsilon set out of [0, 1) in place (a schedule gone wrong) is refused
+    at the next batch with validate, by ClipPPOLoss's message."""
+    actor = gaussian_actor()
+    loss = TRGClipPPOLoss(actor, critic(), clip_epsilon=torch.tensor(0.2))
+    td = batch(actor)
+    loss(td.clone())
+    loss.clip_epsilon.fill_(1.5)
+    with pytest.raises(ValueError, match="clip_epsilon must be < 1"):
+        loss(td.clone())
+
+
+def test_composite_errors_name_the_head_and_the_cause():
+    """A composite policy's bad head is named with what is wrong with it: an index action
+    out of a categorical head's range, a NaN parameter of a Gaussian head."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import bench_loss_overhead as b
+
+    actor = b.make_composite_actor()
+    td = b.make_batch(actor)[:16]
+    kl_to_clip = KLToClip(actor)
+    kl_to_clip.set_keys(action=b.HEADS, sample_log_prob=b.HEAD_LOG_PROBS)
+    bad = td.clone()
+    bad["tool", "action"][1] = 7
+    with pytest.raises(ValueError, match=r"head \('tool', 'action'\) has actions outside \[0, 4\)"):
+        kl_to_clip(bad)
+    bad = td.clone()
+    bad["params", "move", "loc"][3, 0] = math.nan
+    with pytest.raises(ValueError, match=r"head \('move', 'action'\): its whitened action"):
+        kl_to_clip(bad)
+    kl_to_clip(td.clone())  # the clean batch passes

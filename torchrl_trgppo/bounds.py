@@ -35,7 +35,13 @@ from tensordict.nn import (
 )
 from tensordict.utils import NestedKey
 from torch import distributions as D
-from torchrl.modules.distributions import IndependentNormal, TanhNormal
+from torchrl.modules.distributions import (
+    IndependentNormal,
+    MaskedOneHotCategorical,
+    OneHotCategorical,
+    OneHotOrdinal,
+    TanhNormal,
+)
 from torchrl.modules.distributions.truncated_normal import (
     TruncatedNormal as TruncatedNormalBase,
 )
@@ -741,6 +747,20 @@ def trgppo_log_bounds(
         return _gaussian_bounds(
             z, log_prob, delta, clip_epsilon, method, delta_side, validate, truncate, anneal_factor
         )
+    inner = unwrap(dist)
+    one_hot = (D.OneHotCategorical, OneHotCategorical, MaskedOneHotCategorical, OneHotOrdinal)
+    if validate and isinstance(inner, one_hot):
+        # a one-hot policy: its action is the one-hot vector; an index there would be
+        # read against the wrong shape by the loss's log-probability (TorchRL's one-hot
+        # classes report an empty event shape: the logits give K)
+        k = inner.logits.shape[-1]
+        if action.shape[-1:] != (k,) or action.shape[:-1] != log_prob.shape:
+            raise ValueError(
+                f"a OneHotCategorical policy's action must be one-hot, [..., {k}], one per "
+                f"log-probability {tuple(log_prob.shape)}; got an action of shape "
+                f"{tuple(action.shape)} (an index? use Categorical for index actions, or "
+                f"one-hot encode them)."
+            )
     delta = resolve_delta(
         delta, dist, clip_epsilon, method, log_prob, advantage, delta_side, seed_dims
     )
@@ -1029,6 +1049,7 @@ def composite_heads(
         NotImplementedError: a head of another class.
     """
     zs, log_probs = [], []
+    checks = []  # (head, what is wrong, bool tensor), read together: one host read
     present = tensordict.keys(True)
     for name, head in dist.dists.items():
         if name not in present:
@@ -1038,7 +1059,23 @@ def composite_heads(
             )
         action = tensordict.get(name)
         if is_discrete(head):
-            log_probs.append(head.log_prob(action).reshape(*batch_shape, -1))
+            inner = unwrap(head)
+            if validate and isinstance(inner, D.Categorical) and not isinstance(
+                inner, (OneHotCategorical, MaskedOneHotCategorical, OneHotOrdinal)
+            ) and action.numel():  # fmt: skip
+                # an index action: out of range, torch's log_prob fails with a bare index
+                # error (or, on an accelerator, reads out of bounds)
+                k = inner.logits.shape[-1]
+                if bool(((action < 0) | (action >= k)).any()):
+                    raise ValueError(
+                        f"the composite policy's head {name!r} has actions outside "
+                        f"[0, {k}) (its {k} categories): the minimum is "
+                        f"{action.min().item()}, the maximum {action.max().item()}."
+                    )
+            lp = head.log_prob(action)
+            if validate:
+                checks.append((name, "log-probability of the taken action", ~torch.isfinite(lp)))
+            log_probs.append(lp.reshape(*batch_shape, -1))
             continue
         if others is not None and (is_segment_family(head) or is_multi_binary(head)):
             if validate:
@@ -1052,7 +1089,18 @@ def composite_heads(
         limits = None if squash is None else squash_limits(squash.low, squash.high, loc.device)
         # float64, as the single-head path whitens: the bounds are solved in it
         z = whiten(action, loc, scale, squash is not None, limits, validate)
+        if validate:
+            checks.append((name, "whitened action (x - loc) / scale", ~torch.isfinite(z)))
         zs.append(z.reshape(*batch_shape, -1))
+    if checks:
+        flags = torch.stack([bad.any() for _, _, bad in checks]).tolist()
+        for (name, what, _), bad in zip(checks, flags):
+            if bad:
+                raise ValueError(
+                    f"the composite policy's head {name!r}: its {what} holds NaN or "
+                    f"infinite entries (a NaN or infinite parameter or action, a scale "
+                    f"that is not positive, or an action outside the head's support)."
+                )
     like = (zs or log_probs or [tensordict.get(name)])[0]
     empty = like.new_zeros((*batch_shape, 0), dtype=torch.float64)
     z = torch.cat(zs, -1) if zs else empty
@@ -1309,6 +1357,10 @@ class BoundsSource:
                 f"to compile it (and check the data eagerly, e.g. with KLToClip once per "
                 f"batch)."
             )
+        if s.validate and is_tensor_epsilon(clip_epsilon):
+            # a schedule's tensor, annealed in place: its value checked where it is used
+            check_clip_epsilon(clip_epsilon, read=True)
+        self._check_batch(tensordict, caller)
         eps = host_epsilon(clip_epsilon)
         present = tensordict.keys(True)
         if stored and (keys.log_low in present or keys.log_high in present):
@@ -1352,6 +1404,30 @@ class BoundsSource:
             seed_dims=s.seed_dims,
         )  # fmt: skip
         return Bounds(log_low, log_high, eps, s.seed_dims, self, tensordict, old_dist=dist)
+
+    def _check_batch(self, tensordict, caller: str) -> None:
+        # seed_dims leading dimensions are runs: at least one dimension of samples must
+        # remain; a delta tensor may broadcast against the batch, not change its shape
+        s = self.settings
+        shape = tuple(tensordict.batch_size)
+        if s.seed_dims and s.seed_dims >= len(shape):
+            raise ValueError(
+                f"{caller}(seed_dims={s.seed_dims}) treats the batch's first {s.seed_dims} "
+                f"dimension(s) as runs, but the batch has shape {shape}: no dimension of "
+                f"samples is left (seed_dims must be below the batch's {len(shape)})."
+            )
+        delta = s.delta
+        if isinstance(delta, torch.Tensor) and delta.ndim:
+            try:
+                fits = torch.broadcast_shapes(delta.shape, shape) == torch.Size(shape)
+            except RuntimeError:
+                fits = False
+            if not fits:
+                raise ValueError(
+                    f"{caller}'s delta tensor of shape {tuple(delta.shape)} does not "
+                    f"broadcast to the batch's shape {shape} without changing it: give one "
+                    f"delta, one per run (seed_dims) or one per sample."
+                )
 
     def _composite(self, dist, tensordict, eps, advantage) -> Bounds:
         # the bounds' shape is the advantage's: compute it where it is not in the data

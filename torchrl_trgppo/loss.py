@@ -103,6 +103,14 @@ class TRGClipPPOLoss(BoundsAttributes, ClipPPOLoss):
             values (that is a host read).
         **kwargs: every other ``ClipPPOLoss`` argument.
 
+    Raises:
+        ValueError: an empty batch (``ClipPPOLoss``'s log-probability of it fails inside
+            torch; ``KLToClip`` gives empty bounds for one); with ``validate``, a setting
+            or input the bounds cannot take, by name: ``seed_dims`` that leaves no
+            dimension of samples, a ``delta`` tensor that would change the bounds'
+            shape, a tensor ``clip_epsilon`` annealed out of ``[0, 1)``, an index action
+            of a one-hot policy, a composite head's action or parameter (the head named).
+
     Example:
         >>> import torch
         >>> from tensordict import TensorDict
@@ -259,6 +267,14 @@ class TRGClipPPOLoss(BoundsAttributes, ClipPPOLoss):
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if not tensordict.batch_size.numel():
+            # ClipPPOLoss's own log-probability of an empty batch fails inside torch
+            # (TransformedDistribution.log_prob cannot reshape 0 elements)
+            raise ValueError(
+                f"TRGClipPPOLoss got an empty batch (batch size "
+                f"{tuple(tensordict.batch_size)}): there is no loss to compute; skip empty "
+                f"minibatches (KLToClip returns empty bounds for one)."
+            )
         advantage = tensordict.get(self.tensor_keys.advantage, None)
         if advantage is None:
             self._check_estimator_inputs(tensordict)
