@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -283,3 +284,60 @@ def test_the_report_names_the_machines_the_runs_recorded(tmp_path):
     assert report.machines_line(runs) == (
         "Some CPU, 2 cores (2 runs); machines the runs did not record (1 runs)"
     )
+
+
+def test_the_report_checks_what_it_reads(tmp_path, capsys):
+    """A torn metrics.csv (cut mid-row), a file that is not text, an unreadable
+    summary.json and a second copy of a run are each named and left out, with a count in
+    the tables' note, while the good runs are reported; a metric all NaN is drawn as
+    absent; a folder of diverged runs only says so."""
+    src = Path(report.__file__).resolve().parents[2] / "results" / "mujoco" / "hopper" / "ppo"
+    runs = tmp_path / "runs"
+    for k in range(3):
+        dest = runs / "hopper" / "ppo" / f"seed{k}"
+        dest.mkdir(parents=True)
+        text = (src / f"seed{k}" / "metrics.csv").read_text()
+        if k == 2:  # kl_max never computed: all NaN
+            lines = text.splitlines()
+            col = lines[0].split(",").index("kl_max")
+            rows = [line.split(",") for line in lines[1:]]
+            for r in rows:
+                r[col] = "nan"
+            text = "\n".join([lines[0], *(",".join(r) for r in rows)]) + "\n"
+        (dest / "metrics.csv").write_text(text)
+    torn = runs / "hopper" / "ppo" / "seed3"
+    torn.mkdir()
+    good = (src / "seed3" / "metrics.csv").read_text()
+    (torn / "metrics.csv").write_text(good[: len(good) // 2])  # cut mid-row
+    binary = runs / "hopper" / "ppo" / "seed4"
+    binary.mkdir()
+    (binary / "metrics.csv").write_bytes(b"\xff\xfe\x00garbage")
+    # two launched runs of one (protocol, env, algo, seed), and one whose summary.json is torn
+    for name in ("a", "b"):
+        d = runs / "launched" / name
+        d.mkdir(parents=True)
+        (d / "metrics.csv").write_text((src / "seed5" / "metrics.csv").read_text())
+        (d / "summary.json").write_text(json.dumps(
+            {"env": "hopper", "algo": "ppo", "seed": 5, "complete": True}))  # fmt: skip
+    broken = runs / "launched" / "c"
+    broken.mkdir()
+    (broken / "metrics.csv").write_text((src / "seed6" / "metrics.csv").read_text())
+    (broken / "summary.json").write_text('{"env": "hopper", "al')
+    out = tmp_path / "out"
+    found = report.report(runs, out)
+    assert sorted(r["seed"] for r in found) == [0, 1, 2, 5]
+    err = capsys.readouterr().err
+    assert "seed3/metrics.csv: cut mid-row" in err
+    assert "seed4/metrics.csv: not a text file" in err
+    assert "launched/b/metrics.csv: the same run as" in err and "counted once" in err
+    assert "launched/c/summary.json: unreadable summary.json" in err
+    assert "Left out of these tables: 4 metrics.csv" in (out / "table.md").read_text()
+    assert (out / "kl_max_modern.png").is_file()  # drawn from the seeds that have it
+    # a folder whose runs all diverged says so
+    diverged = tmp_path / "diverged" / "r"
+    diverged.mkdir(parents=True)
+    (diverged / "metrics.csv").write_text((src / "seed0" / "metrics.csv").read_text())
+    record = {"env": "hopper", "algo": "ppo", "seed": 0, "complete": False, "status": "diverged"}
+    (diverged / "summary.json").write_text(json.dumps(record))
+    with pytest.raises(SystemExit, match="the 1 found all diverged"):
+        report.report(tmp_path / "diverged", tmp_path / "out2")

@@ -29,6 +29,7 @@ import argparse
 import csv
 import json
 import math
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -187,17 +188,64 @@ def machines_line(runs: list[dict]) -> str:
     return "; ".join(f"{name} ({n} runs)" for name, n in sorted(counts.items()))
 
 
-def find_runs(root: str | Path) -> list[dict]:
-    """Every run below ``root``: its identity, metrics and summary fields."""
-    runs = []
+def torn_csv(path: Path) -> str | None:
+    """Why ``metrics.csv`` cannot be read whole (``None`` when it can): cut mid-row (no
+    final newline, or a row of another width than the header's), not text, or not
+    readable."""
+    try:
+        data = path.read_bytes()
+        text = data.decode("utf-8")
+    except OSError as err:
+        return f"unreadable ({err.strerror or err})"
+    except UnicodeDecodeError:
+        return "not a text file"
+    if not text:
+        return None  # empty: no rows, left out as before
+    if not text.endswith("\n"):
+        return "cut mid-row (no final newline)"
+    try:
+        rows = list(csv.reader(text.splitlines()))
+    except csv.Error as err:
+        return f"not CSV ({err})"
+    header = len(rows[0])
+    widths = {len(r) for r in rows[1:] if r} - {header}
+    if widths:
+        return f"a row of {min(widths)} fields against the header's {header}"
+    return None
+
+
+def find_runs(root: str | Path, left_out: list | None = None) -> list[dict]:
+    """Every run below ``root``: its identity, metrics and summary fields.
+
+    A run whose ``metrics.csv`` is torn or unreadable (:func:`torn_csv`), or whose
+    ``summary.json`` is not valid JSON, is left out; so is a second run of the same
+    (protocol, env, algo, seed) (found in two folders: the first by path is kept, so a
+    run copied twice does not count as two seeds). Each is appended to ``left_out`` (when
+    it is a list) as ``(path, reason)``."""
+    runs, seen = [], {}
+    note = left_out.append if left_out is not None else (lambda item: None)
     for metrics_csv in sorted(Path(root).rglob("metrics.csv")):
-        ident = _run_identity(metrics_csv.parent)
+        try:
+            ident = _run_identity(metrics_csv.parent)
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            note((metrics_csv.parent / "summary.json", f"unreadable summary.json ({err})"))
+            continue
         if ident is None:
+            continue
+        problem = torn_csv(metrics_csv)
+        if problem is not None:
+            note((metrics_csv, problem))
+            continue
+        key = (ident["protocol"], ident["env"], ident["algo"], ident["seed"])
+        if key in seen:
+            note((metrics_csv, f"the same run as {seen[key]} (protocol, task, algorithm and "
+                               f"seed), counted once"))  # fmt: skip
             continue
         threshold = THRESHOLDS.get(ident["env"])
         metrics = read_metrics(metrics_csv)
         if not metrics:
             continue
+        seen[key] = metrics_csv
         summary = summarize_metrics(metrics_csv, ident["total_frames"], threshold)
         runs.append({**ident, **summary, "path": metrics_csv, "metrics": metrics})
     return runs
@@ -393,6 +441,13 @@ FIGURES = (
 )
 
 
+def _has(run: dict, key: str) -> bool:
+    # a metric the run recorded: its column present with a finite value (a KL that was
+    # not computed, all NaN, is drawn as absent)
+    values = run["metrics"].get(key)
+    return values is not None and bool(np.isfinite(values).any())
+
+
 def plot_figures(runs: list[dict], out: Path) -> list[Path]:
     """The paper's figures: return, entropy, upper clipping range and max KL per update,
     one figure per protocol (``<name>_<protocol>.png``), a panel per task, one colour
@@ -413,7 +468,7 @@ def plot_figures(runs: list[dict], out: Path) -> list[Path]:
         cols = min(3, len(envs))
         rows = -(-len(envs) // cols)
         for key, label, stem in FIGURES:
-            if not any(key in r["metrics"] for r in mine):
+            if not any(_has(r, key) for r in mine):  # a column absent or all NaN: no figure
                 continue
             fig, axes = plt.subplots(
                 rows, cols, figsize=(4.2 * cols, 3.0 * rows + 0.6), dpi=110, squeeze=False
@@ -422,7 +477,7 @@ def plot_figures(runs: list[dict], out: Path) -> list[Path]:
             for ax, env in zip(axes.flat, envs):
                 seeds = []
                 for (_, _, algo), rs in _cells([r for r in mine if r["env"] == env]):
-                    rs = [r for r in rs if key in r["metrics"]]
+                    rs = [r for r in rs if _has(r, key)]
                     if not rs:
                         continue
                     n = min(len(r["metrics"]["frames"]) for r in rs)
@@ -576,8 +631,18 @@ def report(runs_dir, out_dir, copy_metrics: bool = False, command: str | None = 
     """Summary CSV, table and figures for every run below ``runs_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    runs = find_runs(runs_dir)
+    left_out: list = []
+    runs = find_runs(runs_dir, left_out)
+    for path, reason in left_out:
+        print(f"report: left out {path}: {reason}", file=sys.stderr)
     if not runs:
+        diverged = diverged_runs(runs_dir)
+        if diverged:
+            names = diverged_line(diverged, Path(runs_dir)).strip()
+            raise SystemExit(
+                f"no runs to report below {runs_dir}: the {len(diverged)} found all diverged "
+                f"({names})"
+            )
         raise SystemExit(f"no runs (metrics.csv) found below {runs_dir}")
     if copy_metrics:
         for r in runs:
@@ -590,6 +655,11 @@ def report(runs_dir, out_dir, copy_metrics: bool = False, command: str | None = 
                 if r.get("machine"):
                     (dest.parent / "machine.txt").write_text(r["machine"] + "\n")
     note = diverged_line(diverged_runs(runs_dir), Path(runs_dir))
+    if left_out:
+        note += (
+            f"Left out of these tables: {len(left_out)} metrics.csv (torn, unreadable or a "
+            f"second copy of a run; the report's output names each).\n"
+        )
     write_summary_csv(runs, out)
     table = write_table(runs, out, note)
     plot_figures(runs, out)
