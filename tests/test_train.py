@@ -515,6 +515,52 @@ def test_a_checkpoint_knows_its_run(tmp_path):
         Trainer(cfg_for(*common, "algo=trgppo", "resume=true"), tmp_path)
 
 
+def test_a_resume_runs_the_update_as_its_checkpoint_did(tmp_path):
+    """A checkpoint records whether the update was compiled; a resume under the other mode
+    is refused by name (the two round apart: the continuation would not be exact)."""
+    from torchrl_trgppo.experiments.config import compile_step
+
+    common = ["env=cartpole", "algo=trgppo", "total_frames=768", *SMALL]
+    Trainer(cfg_for(*common, "stop_at_frames=256"), tmp_path).run(progress=False)
+    assert torch.load(tmp_path / "checkpoint.pt", weights_only=True)["compiled"] is False
+    compiled = cfg_for(*common, "resume=true", "compile=null")
+    if compile_step(compiled):  # a machine where compile=null compiles TRGPPO's step
+        with pytest.raises(ConfigError, match=r"a compiled update, .* by an eager one"):
+            Trainer(compiled, tmp_path)
+    Trainer(cfg_for(*common, "resume=true"), tmp_path).run(progress=False)  # eager: goes on
+
+
+def test_a_missing_logger_extra_is_refused_with_the_settings(tmp_path):
+    """logger=wandb (or tensorboard, mlflow) without its package stops before any
+    environment is built, naming the package and the extra to install."""
+    import importlib.util
+
+    for backend in ("wandb", "tensorboard", "mlflow"):
+        if importlib.util.find_spec(backend) is not None:
+            continue
+        overrides = [f"logger.backend={backend}"] if backend == "mlflow" else [f"logger={backend}"]
+        with pytest.raises(ConfigError, match=rf"logger\.backend={backend} needs the {backend}"):
+            Trainer(cfg_for("env=cartpole", *SMALL, *overrides), tmp_path / backend)
+        assert not (tmp_path / backend / "metrics.csv").exists()
+
+
+def test_the_hydra_record_keeps_every_segments_overrides(tmp_path):
+    """.hydra/segments.yaml lists the first run's overrides and each resume's;
+    overrides.yaml is the last segment's."""
+    from omegaconf import OmegaConf
+
+    common = ["env=cartpole", "algo=ppo", "total_frames=768", *SMALL]
+    out = run_cli(tmp_path, *common, "stop_at_frames=256", timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    out = run_cli(tmp_path, *common, "resume=true", timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    segments = [list(s) for s in OmegaConf.load(tmp_path / ".hydra" / "segments.yaml")]
+    assert len(segments) == 2
+    assert "stop_at_frames=256" in segments[0] and "resume=true" not in segments[0]
+    assert "resume=true" in segments[1]
+    assert list(OmegaConf.load(tmp_path / ".hydra" / "overrides.yaml")) == segments[1]
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_sigint_and_sigterm_checkpoint_and_stop_cleanly(tmp_path, signum):

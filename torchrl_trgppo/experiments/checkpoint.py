@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from torchrl_trgppo.experiments.config import ConfigError, run_configuration
+from torchrl_trgppo.experiments.config import ConfigError, compile_step, run_configuration
 from torchrl_trgppo.experiments.envs import load_normalization_state, normalization_state
 from torchrl_trgppo.experiments.metrics import truncate_csv
 
@@ -104,8 +104,20 @@ def read_checkpoint(path: Path) -> dict:
 
 
 def check_checkpoint_matches(cfg, path: Path) -> None:
-    """A resume's settings are the checkpoint's, or a ConfigError naming each that differs."""
-    saved = _flatten(json.loads(read_checkpoint(path)["config"]))
+    """A resume's settings are the checkpoint's, or a ConfigError naming each that differs;
+    and its update runs as the checkpoint's did, compiled or eager (``compile``): the two
+    round apart, and README promises a resume that continues exactly."""
+    state = read_checkpoint(path)
+    compiled = state.get("compiled")  # absent in checkpoints written before it was kept
+    if compiled is not None and bool(compiled) != compile_step(cfg):
+        mode = {True: "a compiled", False: "an eager"}
+        raise ConfigError(
+            f"resume=true with {mode[compile_step(cfg)]} update, but the checkpoint in "
+            f"{path.parent} was written by {mode[bool(compiled)]} one: the two round "
+            f"apart, so the run would not continue exactly as it would have. Resume with "
+            f"compile={'true' if compiled else 'false'}."
+        )
+    saved = _flatten(json.loads(state["config"]))
     now = _flatten(json.loads(json.dumps(run_configuration(cfg))))
     diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
     if diff:
@@ -212,6 +224,8 @@ def trainer_state(trainer) -> dict:
     return {
         "version": CHECKPOINT_VERSION,
         "config": json.dumps(run_configuration(trainer.cfg), sort_keys=True),
+        # how the update ran: a resume runs it the same way (check_checkpoint_matches)
+        "compiled": bool(compile_step(trainer.cfg)),
         "run_id": trainer.run_id,
         "iteration": trainer.iteration,
         "frames": trainer.frames,

@@ -87,10 +87,20 @@ def write_hydra_record(cfg, run_dir: str) -> None:
     hydra_cfg = HydraConfig.get()
     out = Path(run_dir) / ".hydra"
     out.mkdir(parents=True, exist_ok=True)
+    overrides = list(hydra_cfg.overrides.task)
+    # segments.yaml: every segment's overrides, the first run's and each resume's (the
+    # other files are the last segment's)
+    segments = []
+    if cfg.get("resume", False):
+        if (out / "segments.yaml").is_file():
+            segments = list(OmegaConf.load(out / "segments.yaml"))
+        elif (out / "overrides.yaml").is_file():
+            segments = [list(OmegaConf.load(out / "overrides.yaml"))]
     records = {
         "config.yaml": cfg,
         "hydra.yaml": OmegaConf.create({"hydra": hydra_cfg}),
-        "overrides.yaml": OmegaConf.create(list(hydra_cfg.overrides.task)),
+        "overrides.yaml": OmegaConf.create(overrides),
+        "segments.yaml": OmegaConf.create([*segments, overrides]),
     }
     for name, node in records.items():
         tmp = out / f"{name}.tmp"

@@ -89,6 +89,12 @@ class ConfigWarning(UserWarning):
 
 
 LOGGER_BACKENDS = ("csv", "tensorboard", "wandb", "mlflow", "none")
+# the package each optional TorchRL logger imports, and this project's extra with it
+LOGGER_PACKAGES = {
+    "tensorboard": ("tensorboard", "tensorboard"),
+    "wandb": ("wandb", "wandb"),
+    "mlflow": ("mlflow", "mlflow"),
+}
 
 
 def _check_known_keys(node, prefix: str = "") -> None:
@@ -329,6 +335,15 @@ def validate_config(cfg, run_dir: Path | None = None) -> None:
     if cfg.env.kind not in ("mujoco", "classic", "atari"):
         raise ConfigError(f"env.kind must be mujoco, classic or atari, got {cfg.env.kind!r}.")
     logger = cfg.get("logger", None)
+    if logger is not None and logger.backend in LOGGER_PACKAGES:
+        package, extra = LOGGER_PACKAGES[logger.backend]
+        import importlib.util
+
+        if importlib.util.find_spec(package) is None:
+            raise ConfigError(
+                f"logger.backend={logger.backend} needs the {package} package, which is not "
+                f'installed: pip install -e ".[{extra}]" (or logger=csv, the default).'
+            )
     if logger is not None and logger.backend not in LOGGER_BACKENDS:
         raise ConfigError(
             f"logger.backend must be one of {LOGGER_BACKENDS}, got {logger.backend!r} "
