@@ -684,3 +684,62 @@ def test_a_plain_run_prints_no_dependency_warning(tmp_path):
     assert out.returncode == 0, out.stderr[-2000:]
     text = out.stdout + out.stderr
     assert "settotalmass" not in text and "Warning" not in text and "WARNING" not in text, text
+
+
+def test_a_run_folder_that_cannot_hold_the_run_is_refused_before_any_environment(tmp_path):
+    """A run folder below a file, or with a folder where the run writes a file, is refused
+    by name before anything is built or written."""
+    from torchrl_trgppo.experiments.checkpoint import check_run_folder
+
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(ConfigError, match=r"a_file is a file \(hydra\.run\.dir\)"):
+        Trainer(cfg_for("env=cartpole", *SMALL), tmp_path / "a_file" / "run")
+    for name in ("checkpoint.pt", "summary.json", "metrics.csv"):
+        run = tmp_path / f"run_{name}"
+        (run / name).mkdir(parents=True)
+        with pytest.raises(ConfigError, match=rf"{re.escape(name)} is a folder where the run"):
+            Trainer(cfg_for("env=cartpole", *SMALL), run)
+        assert sorted(p.name for p in run.iterdir()) == [name]  # nothing written
+    check_run_folder(tmp_path / "fresh" / "run")  # a new folder is made
+    assert (tmp_path / "fresh" / "run").is_dir()
+
+
+def test_an_unusable_inductor_cache_runs_eagerly_or_is_refused(tmp_path, monkeypatch):
+    """compile: null with an inductor cache folder below a file runs eagerly with a
+    warning line naming it; compile=true is refused by name."""
+    import shutil
+
+    from torchrl_trgppo.experiments.config import ConfigWarning, compile_step
+
+    if shutil.which(os.environ.get("CXX", "g++")) is None or (
+        torch.backends.cpu.get_cpu_capability() == "DEFAULT"
+    ):
+        pytest.skip("compile: null runs eagerly here whatever the cache (no compiler, or scalar)")
+    blocker = tmp_path / "cache_is_a_file"
+    blocker.write_text("x")
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(blocker / "inductor"))
+    with pytest.warns(ConfigWarning, match="runs the update eagerly: the inductor cache"):
+        compiled = compile_step(cfg_for("env=cartpole", "algo=trgppo", "compile=null"))
+    assert compiled is False
+    with pytest.raises(ConfigError, match=r"compile=true: the inductor cache folder .* is a file"):
+        compile_step(cfg_for("env=cartpole", "algo=trgppo", "compile=true"))
+    monkeypatch.delenv("TORCHINDUCTOR_CACHE_DIR")
+    assert compile_step(cfg_for("env=cartpole", "algo=trgppo", "compile=null")) is True
+
+
+def test_a_disk_full_mid_run_ends_in_one_line(tmp_path):
+    """A write that fails mid-run (here a file-size limit, as a full disk fails it) ends
+    the run with one line naming the path and the cause, exit status 1, no traceback."""
+    import resource
+
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # the write fails instead
+        resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
+
+    cmd = [sys.executable, str(ROOT / "examples" / "train.py"), *EAGER,
+           f"hydra.run.dir={tmp_path}", "env=cartpole", "total_frames=2048", *SMALL]  # fmt: skip
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=180, cwd=ROOT,
+                         preexec_fn=limit)  # fmt: skip
+    assert out.returncode == 1, out.stderr[-2000:]
+    assert "file system error:" in out.stderr and "Traceback" not in out.stderr
+    assert "File too large" in out.stderr

@@ -10,6 +10,7 @@ edited), before anything in the run folder is touched."""
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
 import signal
@@ -48,13 +49,17 @@ CHECKPOINT_VERSION = 4
 
 def save_checkpoint(state: dict, path: str | os.PathLike) -> Path:
     """Write ``state`` to ``path`` atomically: a temporary file in the same folder, fsync,
-    then ``os.replace``, so a run killed mid-write leaves the previous checkpoint intact."""
+    then ``os.replace``, so a run killed mid-write leaves the previous checkpoint intact.
+    Serialised in memory first: a write the file system refuses (disk full) then raises
+    its own ``OSError`` (torch's file writer would report it as a bare RuntimeError)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
-            torch.save(state, f)
+            f.write(buffer.getbuffer())
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -188,9 +193,44 @@ def check_rows(state: dict, run_dir: Path) -> None:
             )
 
 
-def check_run_dir(cfg, run_dir: Path) -> None:
-    """A new run needs a directory without a checkpoint; a resume needs the run's own."""
+#: the files a run writes in its folder (and each seed's): none may be a folder
+RUN_FILES = (CHECKPOINT, "metrics.csv", "summary.json", "learning_curve.png", "run.lock")
+
+
+def check_run_folder(run_dir: Path) -> None:
+    """The run folder can hold the run: not a file nor below one, creatable, writable,
+    with no folder where the run writes a file (:data:`RUN_FILES`); a ConfigError naming
+    the path and the cause otherwise. Checked before any environment is built."""
     run_dir = Path(run_dir)
+    for p in (run_dir, *run_dir.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise ConfigError(
+                    f"the run folder {run_dir} cannot be made: {p} is a file (hydra.run.dir)."
+                )
+            break
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=run_dir, prefix=".write-check-"):
+            pass
+    except OSError as err:
+        raise ConfigError(
+            f"the run folder {run_dir} is not writable: {err.strerror or err} "
+            f"({err.filename or run_dir})."
+        ) from None
+    for name in RUN_FILES:
+        if (run_dir / name).is_dir():
+            raise ConfigError(
+                f"{run_dir / name} is a folder where the run writes its {name}: remove it or "
+                f"choose another hydra.run.dir."
+            )
+
+
+def check_run_dir(cfg, run_dir: Path) -> None:
+    """A new run needs a directory without a checkpoint; a resume needs the run's own
+    (and either a folder that can hold it: :func:`check_run_folder`)."""
+    run_dir = Path(run_dir)
+    check_run_folder(run_dir)
     if cfg.resume and not (run_dir / CHECKPOINT).is_file():
         raise ConfigError(
             f"resume=true but the run directory {run_dir} holds no {CHECKPOINT}; start a new "
@@ -225,7 +265,7 @@ def trainer_state(trainer) -> dict:
         "version": CHECKPOINT_VERSION,
         "config": json.dumps(run_configuration(trainer.cfg), sort_keys=True),
         # how the update ran: a resume runs it the same way (check_checkpoint_matches)
-        "compiled": bool(compile_step(trainer.cfg)),
+        "compiled": trainer.step.graph is not None,
         "run_id": trainer.run_id,
         "iteration": trainer.iteration,
         "frames": trainer.frames,

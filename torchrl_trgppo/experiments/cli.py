@@ -8,6 +8,7 @@ configuration to :class:`~torchrl_trgppo.experiments.trainer.Trainer` or the ban
 from __future__ import annotations
 
 import atexit
+import errno
 import json
 import multiprocessing
 import os
@@ -117,6 +118,13 @@ def _show_warnings(caught) -> None:
             warnings.showwarning(w.message, w.category, w.filename, w.lineno)
 
 
+#: the errors of writing a run's files that end it with one line (exit status 1): disk
+#: full or over quota, a file too large, a read-only or vanished folder, an I/O error
+FILE_SYSTEM_FAULTS = {
+    errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EACCES, errno.EPERM,
+    errno.ENOENT, errno.ENOTDIR, errno.EISDIR, errno.EIO,
+}  # fmt: skip
+
 #: whether Hydra reached the app's task function: a failure before it (an override or a
 #: type Hydra's composition refuses) is a refused configuration, exit status 2, not 1
 TASK = {"started": False}
@@ -165,6 +173,17 @@ def train(cfg) -> dict:
     trainer.logger = make_logger(cfg, run_dir)
     try:
         summary = trainer.run(progress=bool(cfg.progress))
+    except OSError as err:  # disk full, a file made read-only mid-run: one line, exit 1
+        if err.errno not in FILE_SYSTEM_FAULTS:
+            raise
+        where = err.filename or run_dir
+        print(
+            f"file system error: {where}: {err.strerror or err}. The checkpoint written "
+            f"before it (if any) holds the last complete iteration: resume=true continues "
+            f"from it once the fault is fixed.",
+            file=sys.stderr,
+        )
+        raise SystemExit(1) from None
     finally:
         if trainer.logger is not None:  # TensorBoard's events are written on close
             trainer.logger.close()

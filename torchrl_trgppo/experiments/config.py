@@ -419,7 +419,14 @@ def compile_step(cfg) -> bool:
     no_compiler = shutil.which(cxx) is None
     scalar_cpu = torch.backends.cpu.get_cpu_capability() == "DEFAULT"
     if wanted is None:
-        return loss == "trgppo" and not (no_compiler or scalar_cpu)
+        if loss != "trgppo" or no_compiler or scalar_cpu:
+            return False
+        problem = inductor_cache_problem()
+        if problem:
+            warnings.warn(f"compile: null runs the update eagerly: {problem}", ConfigWarning,
+                          stacklevel=2)  # fmt: skip
+            return False
+        return True
     if loss == "kl_penalty":
         raise ConfigError(
             f"compile=true cannot compile algo={cfg.algo.name}: TorchRL's KLPENPPOLoss "
@@ -443,7 +450,32 @@ def compile_step(cfg) -> bool:
             "compile=true cannot build inductor's kernels with torch's scalar CPU kernels "
             "(ATEN_CPU_CAPABILITY=default): set compile=false or unset ATEN_CPU_CAPABILITY."
         )
+    problem = inductor_cache_problem()
+    if problem:
+        raise ConfigError(f"compile=true: {problem}; fix it or set compile=false.")
     return True
+
+
+def inductor_cache_problem() -> str | None:
+    """Why inductor could not keep its compiled kernels (``None`` when it can): the folder
+    the compiled step uses (``TORCHINDUCTOR_CACHE_DIR``, else the default with this CPU's
+    capability appended, :func:`~torchrl_trgppo.experiments.step.inductor_cache_per_capability`)
+    is a file, sits below a file, or cannot be written."""
+    env = os.environ.get("TORCHINDUCTOR_CACHE_DIR")
+    if env is None:
+        from torch._inductor.runtime.cache_dir_utils import default_cache_dir
+
+        capability = torch.backends.cpu.get_cpu_capability().lower()
+        env = f"{os.path.abspath(default_cache_dir())}_{capability}"
+    path = Path(env)
+    for p in (path, *path.parents):
+        if p.exists():
+            if not p.is_dir():
+                return f"the inductor cache folder {path} cannot be made: {p} is a file"
+            if not os.access(p, os.W_OK | os.X_OK):
+                return f"the inductor cache folder {path} is not writable ({p})"
+            return None
+    return None
 
 
 def planned_frames(cfg) -> int:

@@ -34,6 +34,7 @@ from torchrl_trgppo.experiments.checkpoint import (
     CHECKPOINT,
     StopOnSignal,
     check_run_dir,
+    check_run_folder,
     restore_trainer,
     trainer_state,
     write_trainer_checkpoint,
@@ -92,7 +93,7 @@ class Trainer:
             [self.run_dir] if n == 1 else [self.run_dir / f"seed{s}" for s in self.seeds]
         )
         for d in self.seed_dirs:
-            d.mkdir(parents=True, exist_ok=True)
+            check_run_folder(d)
         self.total_frames = int(cfg.total_frames)  # per seed
         self.stop_at = int(cfg.stop_at_frames) if cfg.stop_at_frames is not None else None
         self.frames_per_batch = int(cfg.ppo.frames_per_batch)  # per seed
