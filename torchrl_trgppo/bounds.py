@@ -1049,7 +1049,6 @@ def composite_heads(
         NotImplementedError: a head of another class.
     """
     zs, log_probs = [], []
-    checks = []  # (head, what is wrong, bool tensor), read together: one host read
     present = tensordict.keys(True)
     for name, head in dist.dists.items():
         if name not in present:
@@ -1060,21 +1059,20 @@ def composite_heads(
         action = tensordict.get(name)
         if is_discrete(head):
             inner = unwrap(head)
-            if validate and isinstance(inner, D.Categorical) and not isinstance(
+            index = isinstance(inner, D.Categorical) and not isinstance(
                 inner, (OneHotCategorical, MaskedOneHotCategorical, OneHotOrdinal)
-            ) and action.numel():  # fmt: skip
-                # an index action: out of range, torch's log_prob fails with a bare index
-                # error (or, on an accelerator, reads out of bounds)
-                k = inner.logits.shape[-1]
+            )  # fmt: skip
+            k = inner.logits.shape[-1]
+            if validate and index and action.device.type != "cpu" and action.numel():
+                # an accelerator reads an index out of range without an error: check first
                 if bool(((action < 0) | (action >= k)).any()):
-                    raise ValueError(
-                        f"the composite policy's head {name!r} has actions outside "
-                        f"[0, {k}) (its {k} categories): the minimum is "
-                        f"{action.min().item()}, the maximum {action.max().item()}."
-                    )
-            lp = head.log_prob(action)
-            if validate:
-                checks.append((name, "log-probability of the taken action", ~torch.isfinite(lp)))
+                    raise ValueError(_out_of_range(name, k, action))
+            try:
+                lp = head.log_prob(action)
+            except (IndexError, RuntimeError) as err:  # torch's bare index error on the CPU
+                if index and bool(((action < 0) | (action >= k)).any()):
+                    raise ValueError(_out_of_range(name, k, action)) from err
+                raise
             log_probs.append(lp.reshape(*batch_shape, -1))
             continue
         if others is not None and (is_segment_family(head) or is_multi_binary(head)):
@@ -1089,23 +1087,45 @@ def composite_heads(
         limits = None if squash is None else squash_limits(squash.low, squash.high, loc.device)
         # float64, as the single-head path whitens: the bounds are solved in it
         z = whiten(action, loc, scale, squash is not None, limits, validate)
-        if validate:
-            checks.append((name, "whitened action (x - loc) / scale", ~torch.isfinite(z)))
         zs.append(z.reshape(*batch_shape, -1))
-    if checks:
-        flags = torch.stack([bad.any() for _, _, bad in checks]).tolist()
-        for (name, what, _), bad in zip(checks, flags):
-            if bad:
-                raise ValueError(
-                    f"the composite policy's head {name!r}: its {what} holds NaN or "
-                    f"infinite entries (a NaN or infinite parameter or action, a scale "
-                    f"that is not positive, or an action outside the head's support)."
-                )
     like = (zs or log_probs or [tensordict.get(name)])[0]
     empty = like.new_zeros((*batch_shape, 0), dtype=torch.float64)
     z = torch.cat(zs, -1) if zs else empty
     log_prob = torch.cat(log_probs, -1).to(torch.float64) if log_probs else empty
     return z, log_prob
+
+
+def _out_of_range(name, k: int, action: torch.Tensor) -> str:
+    return (
+        f"the composite policy's head {name!r} has actions outside [0, {k}) (its {k} "
+        f"categories): the minimum is {action.min().item()}, the maximum "
+        f"{action.max().item()}."
+    )
+
+
+def bad_composite_head(dist: CompositeDistribution, tensordict: TensorDictBase) -> str | None:
+    """The first head of ``dist`` whose coordinates the bounds read are not finite, named
+    with what is wrong (``None`` if none): read only after a check of all the heads
+    together failed, so that a good batch pays for one check, not one per head."""
+    for name, head in dist.dists.items():
+        action = tensordict.get(name)
+        if is_discrete(head):
+            values, what = head.log_prob(action), "log-probability of the taken action"
+        elif is_segment_family(head) or is_multi_binary(head):
+            continue  # checked by name where they are read (_check_support)
+        else:
+            loc, scale, squash = gaussian_parts(head)
+            limits = None if squash is None else squash_limits(squash.low, squash.high,
+                                                               loc.device)  # fmt: skip
+            values = whiten(action, loc, scale, squash is not None, limits, True)
+            what = "whitened action (x - loc) / scale"
+        if not bool(torch.isfinite(values).all()):
+            return (
+                f"the composite policy's head {name!r}: its {what} holds NaN or infinite "
+                f"entries (a NaN or infinite parameter or action, a scale that is not "
+                f"positive, or an action outside the head's support)."
+            )
+    return None
 
 
 def _heads_dtype(dist: CompositeDistribution) -> torch.dtype:
@@ -1152,6 +1172,23 @@ def composite_trgppo_log_bounds(
     Returns:
         ``(log_low, log_high)`` of :func:`composite_batch_shape`.
     """
+    try:
+        return _composite_bounds(
+            dist, tensordict, delta, clip_epsilon, method, advantage, validate, delta_side,
+            truncate, anneal_factor, seed_dims,
+        )  # fmt: skip
+    except ValueError as err:
+        named = bad_composite_head(dist, tensordict) if validate and (
+            "NaN or infinite" in str(err)) else None  # fmt: skip
+        if named is None:
+            raise
+        raise ValueError(named) from err
+
+
+def _composite_bounds(
+    dist, tensordict, delta, clip_epsilon, method, advantage, validate, delta_side, truncate,
+    anneal_factor, seed_dims,
+):  # fmt: skip
     batch_shape = composite_batch_shape(dist, advantage)
     others = []
     z, log_prob = composite_heads(dist, tensordict, batch_shape, validate, others)

@@ -1310,9 +1310,10 @@ def composite_log_bounds(
         # Newton on log KL - log delta: nearly linear in eta both where KL ~ tau^2 and
         # next to a Gaussian pole (KL ~ e^eta)
         kl2, slope = family.kl2_and_slope(eta)
-        small = kl2 < c.tiny * 1e20  # KL underflows: d log KL / d eta = 2 there
-        log_slope = torch.where(small, c.two, slope / kl2.clamp_min(c.tiny))
-        f = torch.log(kl2.clamp_min(c.tiny)) - log_2delta
+        kl2_safe = kl2.clamp_min(c.tiny)
+        # where KL underflows d log KL / d eta = 2
+        log_slope = torch.where(kl2 < c.tiny * 1e20, c.two, slope / kl2_safe)
+        f = torch.log(kl2_safe) - log_2delta
         return f, f / log_slope
 
     eta = joint_roots(f_and_step, eta, steps)
@@ -1413,9 +1414,9 @@ def composite_delta_from_epsilon(
     kl = (p * _excess(x)).sum(-1) - one_m_p.sum(-1) * (tau + log_omt)
     if d:
         kl = kl + (log_omt + tau / (c.one - tau)) * (0.5 * d)
-    # above, without Gaussian coordinates the joint ratio cannot pass 1 / prod p
-    reachable = ~up | (d > 0) | ((-lp).sum(-1) > target)
-    usable = reachable & (adv != 0)
+    usable = adv != 0
+    if not d:  # above, without Gaussian coordinates the joint ratio cannot pass 1 / prod p
+        usable = usable & (~up | ((-lp).sum(-1) > target))
     kl = torch.where(usable, kl, torch.zeros_like(kl))
     if dim is None:
         delta = kl.amax() if kl.numel() else kl.new_zeros(())
