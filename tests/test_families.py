@@ -629,3 +629,59 @@ def test_auto_delta_refuses_a_broken_advantage_by_name():
         trgppo_log_bounds(dist, action, dist.log_prob(action), "auto", 0.2, advantage=advantage)
     with pytest.raises(KeyError, match="needs the advantage"):
         trgppo_log_bounds(dist, action, dist.log_prob(action), "auto", 0.2)
+
+
+@pytest.mark.slow  # about four minutes of inductor here
+@pytest.mark.compile
+def test_a_composite_with_segment_heads_compiles_with_fullgraph():
+    """torch.compile(fullgraph=True) of the loss on a Beta + Gaussian + categorical
+    composite: no graph break (the segment solver and the Beta's map run their fixed
+    steps while tracing), and the eager loss's values."""
+    from tensordict.nn import ProbabilisticTensorDictModule, ProbabilisticTensorDictSequential
+    from torch import nn
+
+    torch.manual_seed(0)
+    lin = nn.Linear(3, 9)
+
+    def make(obs):
+        out = lin(obs)
+        pos = nn.functional.softplus
+        return (pos(out[:, :2]) + 0.5, pos(out[:, 2:4]) + 0.5, out[:, 4:5],
+                pos(out[:, 5:6]) + 0.1, out[:, 5:9])  # fmt: skip
+
+    keys = [
+        ("params", "beta", "concentration1"),
+        ("params", "beta", "concentration0"),
+        ("params", "gauss", "loc"),
+        ("params", "gauss", "scale"),
+        ("params", "cat", "logits"),
+    ]
+
+    def composite(params):
+        return CompositeDistribution(
+            params,
+            distribution_map={"beta": independent_beta, "gauss": D.Normal, "cat": D.Categorical},
+            name_map={"beta": "a_beta", "gauss": "a_gauss", "cat": "a_cat"},
+        )
+
+    actor = ProbabilisticTensorDictSequential(
+        TensorDictModule(make, ["observation"], keys),
+        ProbabilisticTensorDictModule(
+            ["params"], ["a_beta", "a_gauss", "a_cat"], distribution_class=composite,
+            return_log_prob=True,
+        ),
+    )  # fmt: skip
+    td = _batch(actor, n=16)
+    td["value_target"] = torch.randn(16, 1)
+    critic = ValueOperator(nn.Linear(3, 1), in_keys=["observation"])
+
+    def loss():
+        out = TRGClipPPOLoss(actor, critic, delta=0.05, clip_epsilon=0.2, validate=False,
+                             entropy_bonus=False)  # fmt: skip
+        names = ["a_beta", "a_gauss", "a_cat"]
+        out.set_keys(action=names, sample_log_prob=[f"{n}_log_prob" for n in names])
+        return out
+
+    eager, compiled = loss()(td.clone()), torch.compile(loss(), fullgraph=True)(td.clone())
+    for key in ("loss_objective", "loss_critic"):
+        torch.testing.assert_close(compiled[key], eager[key], rtol=1e-5, atol=1e-6)
