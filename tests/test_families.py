@@ -498,6 +498,35 @@ def test_the_loss_trains_every_family(kind):
     assert torch.isfinite(out["clip_fraction"]) and torch.isfinite(out["kl_approx"])
 
 
+def beta_gauss_cat_actor(make):
+    """A composite actor of a two-coordinate Beta, a Gaussian and a 4-way categorical
+    head; ``make(observation)`` gives its five parameter tensors."""
+    from tensordict.nn import ProbabilisticTensorDictModule, ProbabilisticTensorDictSequential
+
+    keys = [
+        ("params", "beta", "concentration1"),
+        ("params", "beta", "concentration0"),
+        ("params", "gauss", "loc"),
+        ("params", "gauss", "scale"),
+        ("params", "cat", "logits"),
+    ]
+
+    def composite(params):
+        return CompositeDistribution(
+            params,
+            distribution_map={"beta": independent_beta, "gauss": D.Normal, "cat": D.Categorical},
+            name_map={"beta": "a_beta", "gauss": "a_gauss", "cat": "a_cat"},
+        )
+
+    return ProbabilisticTensorDictSequential(
+        TensorDictModule(make, ["observation"], keys),
+        ProbabilisticTensorDictModule(
+            ["params"], ["a_beta", "a_gauss", "a_cat"], distribution_class=composite,
+            return_log_prob=True,
+        ),
+    )  # fmt: skip
+
+
 def test_a_composite_of_beta_gaussian_and_categorical_heads():
     def make(obs):
         n = obs.shape[0]
@@ -509,31 +538,7 @@ def test_a_composite_of_beta_gaussian_and_categorical_heads():
             torch.zeros(n, 4),
         )
 
-    keys = [
-        ("params", "beta", "concentration1"),
-        ("params", "beta", "concentration0"),
-        ("params", "gauss", "loc"),
-        ("params", "gauss", "scale"),
-        ("params", "cat", "logits"),
-    ]
-    net = TensorDictModule(make, ["observation"], keys)
-
-    def composite(params):
-        return CompositeDistribution(
-            params,
-            distribution_map={"beta": independent_beta, "gauss": D.Normal, "cat": D.Categorical},
-            name_map={"beta": "a_beta", "gauss": "a_gauss", "cat": "a_cat"},
-        )
-
-    from tensordict.nn import ProbabilisticTensorDictModule, ProbabilisticTensorDictSequential
-
-    actor = ProbabilisticTensorDictSequential(
-        net,
-        ProbabilisticTensorDictModule(
-            ["params"], ["a_beta", "a_gauss", "a_cat"], distribution_class=composite,
-            return_log_prob=True,
-        ),
-    )  # fmt: skip
+    actor = beta_gauss_cat_actor(make)
     td = _batch(actor, n=8)
     dist = actor.get_dist(td)
     out = KLToClip(actor, delta=0.05, clip_epsilon=0.2, truncate=False)(td.clone())
@@ -637,7 +642,6 @@ def test_a_composite_with_segment_heads_compiles_with_fullgraph():
     """torch.compile(fullgraph=True) of the loss on a Beta + Gaussian + categorical
     composite: no graph break (the segment solver and the Beta's map run their fixed
     steps while tracing), and the eager loss's values."""
-    from tensordict.nn import ProbabilisticTensorDictModule, ProbabilisticTensorDictSequential
     from torch import nn
 
     torch.manual_seed(0)
@@ -649,28 +653,7 @@ def test_a_composite_with_segment_heads_compiles_with_fullgraph():
         return (pos(out[:, :2]) + 0.5, pos(out[:, 2:4]) + 0.5, out[:, 4:5],
                 pos(out[:, 5:6]) + 0.1, out[:, 5:9])  # fmt: skip
 
-    keys = [
-        ("params", "beta", "concentration1"),
-        ("params", "beta", "concentration0"),
-        ("params", "gauss", "loc"),
-        ("params", "gauss", "scale"),
-        ("params", "cat", "logits"),
-    ]
-
-    def composite(params):
-        return CompositeDistribution(
-            params,
-            distribution_map={"beta": independent_beta, "gauss": D.Normal, "cat": D.Categorical},
-            name_map={"beta": "a_beta", "gauss": "a_gauss", "cat": "a_cat"},
-        )
-
-    actor = ProbabilisticTensorDictSequential(
-        TensorDictModule(make, ["observation"], keys),
-        ProbabilisticTensorDictModule(
-            ["params"], ["a_beta", "a_gauss", "a_cat"], distribution_class=composite,
-            return_log_prob=True,
-        ),
-    )  # fmt: skip
+    actor = beta_gauss_cat_actor(make)
     td = _batch(actor, n=16)
     td["value_target"] = torch.randn(16, 1)
     critic = ValueOperator(nn.Linear(3, 1), in_keys=["observation"])
