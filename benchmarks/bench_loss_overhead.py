@@ -20,6 +20,10 @@ adds time, and the median):
 ``Categorical`` of 4 actions, in one ``CompositeDistribution`` (the joint range of
 ``kl2clip.composite_log_bounds``), against ``ClipPPOLoss`` on the same actor.
 
+``--count-ops``: also the number of torch ops one forward dispatches (a
+``TorchDispatchMode`` over one minibatch), for each loss: at 64 samples each op costs
+its dispatch, a few microseconds, whatever it computes.
+
 ``--quick`` (what ``.ci/run`` runs): two rounds of 10 calls, eager only; it checks that
 the script runs, its ratios mean little.
 """
@@ -35,6 +39,7 @@ from tensordict import TensorDict
 from tensordict.nn import AddStateIndependentNormalScale, CompositeDistribution, TensorDictModule
 from torch import distributions as D
 from torch import nn
+from torch.utils._python_dispatch import TorchDispatchMode
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import IndependentNormal, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
@@ -116,6 +121,25 @@ def make_batch(actor):
     return td
 
 
+class OpCounter(TorchDispatchMode):
+    """Counts the ops torch dispatches inside it (forward only: no backward runs)."""
+
+    def __init__(self):
+        super().__init__()
+        self.ops = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.ops += 1
+        return func(*args, **(kwargs or {}))
+
+
+def count_ops(loss, minibatch) -> int:
+    loss(minibatch)  # warm caches (the constants, the keys) outside the count
+    with OpCounter() as counter:
+        loss(minibatch)
+    return counter.ops
+
+
 def time_calls(fn, minibatches, calls: int) -> float:
     start = time.perf_counter()
     for i in range(calls):
@@ -132,6 +156,7 @@ def main(argv=None) -> None:
     parser.add_argument("--statistic", choices=("min", "median"), default="min", help="over rounds")
     parser.add_argument("--quick", action="store_true", help="2 rounds of 10 calls, eager (CI)")
     parser.add_argument("--actor", choices=("tanh_normal", "composite"), default="tanh_normal")
+    parser.add_argument("--count-ops", action="store_true", help="ops per forward, each loss")
     args = parser.parse_args(argv)
     if args.quick:
         args.rounds, args.calls, args.no_compile = 2, 10, True
@@ -183,6 +208,10 @@ def main(argv=None) -> None:
             torch.compile(trg_c, fullgraph=True),
             bounded,
         )
+    if args.count_ops or args.quick:
+        for name in ("ClipPPOLoss", "TRGClipPPOLoss", "TRGClipPPOLoss + KLToClip"):
+            fn, mbs = cases[name]
+            print(f"{name}: {count_ops(fn, mbs[0])} ops per forward")
     for fn, mbs in cases.values():  # warm-up (and compilation)
         time_calls(fn, mbs, 20)
     times = {name: [] for name in cases}

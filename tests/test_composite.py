@@ -161,10 +161,11 @@ def test_stopping_once_settled_gives_the_fixed_steps_values(monkeypatch, delta):
     """On the CPU the joint solver and its epsilon rule stop once every root has
     settled (plain Newton first, the safeguarded iteration where some root does not
     settle): the same bounds and delta as every fixed step run, to 1e-10 (the
-    rounding of a solve at delta = 1e-5; the steps table asks 1e-9), over the
-    steps table's hard cases (rare actions next to their pole, |z| up to 150), in far
-    fewer evaluations on ordinary inputs. Fails if a root is taken as settled before it
-    is, or if the early stop never happens."""
+    rounding of a solve at delta = 1e-5; the steps table asks 1e-9), and for float32
+    results (which may stop sooner, :func:`kl2clip.settle_tolerance`) to float32's
+    rounding, over the steps table's hard cases (rare actions next to their pole, |z|
+    up to 150), in three evaluations on an ordinary minibatch at delta = 0.02. Fails if
+    a root is taken as settled before it is, or if the early stop never happens."""
     calls = []
     evaluate = kl2clip._JointFamily.kl2_and_slope
 
@@ -188,14 +189,21 @@ def test_stopping_once_settled_gives_the_fixed_steps_values(monkeypatch, delta):
             monkeypatch.setattr(kl2clip, "STOP_WHEN_SETTLED", stop)
             calls.clear()
             bounds = torch.stack(composite_log_bounds(z, log_prob, delta))
-            out[stop] = (bounds, len(calls))
+            narrow = torch.stack(composite_log_bounds(z, log_prob, delta, dtype=torch.float32))
+            out[stop] = (bounds, len(calls), narrow)
             if log_prob.shape[-1]:
-                rule = composite_delta_from_epsilon(log_prob, adv, 0.2, z.shape[-1])
-                out[stop] += (rule,)
-        (early, n_early, *rule_early), (fixed, n_fixed, *rule_fixed) = out[True], out[False]
+                d = z.shape[-1]
+                rule = composite_delta_from_epsilon(log_prob, adv, 0.2, d)
+                rule32 = composite_delta_from_epsilon(log_prob, adv, 0.2, d, dtype=torch.float32)
+                out[stop] += (rule, rule32)
+        (early, n_early, narrow_early, *rule_early) = out[True]
+        (fixed, n_fixed, narrow_fixed, *rule_fixed) = out[False]
         torch.testing.assert_close(early, fixed, rtol=1e-10, atol=1e-300)
-        for e, f in zip(rule_early, rule_fixed):
-            torch.testing.assert_close(e, f, rtol=1e-10, atol=0)
+        assert narrow_early.dtype == torch.float32
+        # two roundings of float32 (1.2e-7 each) apart at most
+        torch.testing.assert_close(narrow_early, narrow_fixed, rtol=2.4e-7, atol=1e-38)
+        for e, f, rtol in zip(rule_early, rule_fixed, (1e-10, 1e-9)):
+            torch.testing.assert_close(e, f, rtol=rtol, atol=0)
         assert n_early <= n_fixed
     if delta >= 0.02:  # some root next to a pole did not settle: the safeguards ran
         assert any(fallbacks)
@@ -206,7 +214,7 @@ def test_stopping_once_settled_gives_the_fixed_steps_values(monkeypatch, delta):
     monkeypatch.setattr(kl2clip, "STOP_WHEN_SETTLED", True)
     calls.clear()
     composite_log_bounds(z, log_prob, min(delta, 0.3))
-    assert len(calls) <= 5, len(calls)
+    assert len(calls) <= (3 if delta <= 0.02 else 5), len(calls)
 
 
 def test_joint_bounds_properties():

@@ -869,10 +869,11 @@ def _composite_exact(
             )
         if validate and not advantage_checked:
             check_advantage(advantage)
-        rule = functools.partial(composite_delta_from_epsilon, gaussian_dims=z.shape[-1])
+        rule = functools.partial(
+            composite_delta_from_epsilon, gaussian_dims=z.shape[-1], dtype=dtype
+        )
         delta = _per_run(rule, log_prob, advantage, clip_epsilon, seed_dims, heads=True)
-    log_low, log_high = composite_log_bounds(z, log_prob, delta, validate=validate)
-    log_low, log_high = log_low.to(dtype), log_high.to(dtype)
+    log_low, log_high = composite_log_bounds(z, log_prob, delta, validate=validate, dtype=dtype)
     return _finish(log_low, log_high, clip_epsilon, truncate, anneal_factor)
 
 

@@ -477,6 +477,7 @@ class _Constants:
             return torch.tensor(value, dtype=dtype, device=device)
 
         self.one = c(1.0)
+        self.minus_one = c(-1.0)
         self.half = c(0.5)
         self.two = c(2.0)
         self.four = c(4.0)
@@ -484,6 +485,14 @@ class _Constants:
         self.tiny = torch.finfo(dtype).tiny
         self._dtype, self._device = dtype, device
         self._start: dict = {}
+
+    def upper(self, ndim: int) -> torch.Tensor:
+        """``[False, True]`` viewed ``[2, 1, ...]`` (``ndim`` dimensions): the upper side
+        of the stacked solvers."""
+        key = ("upper", ndim)
+        if key not in self._start:
+            self._start[key] = (self.sides > 0).view(2, *([1] * (ndim - 1)))
+        return self._start[key]
 
     def start_coefficients(self, d: int, ndim: int) -> tuple[torch.Tensor, torch.Tensor]:
         """``(offsets, signs)`` of :func:`_gaussian_start`'s series, ``[4, 1, ...]``."""
@@ -983,18 +992,16 @@ class _JointFamily:
     ``sigmoid(-eta)``, so that they keep their digits next to a pole, where the lower
     bound of a rare action lies (``log(q / p) ~ -delta / p``, ``eta ~ delta / p``)."""
 
-    def __init__(self, z2, cat, signed_ends, c: _Constants):
+    def __init__(self, z2, cat, ends, signed_ends, pole, c: _Constants):
         self.z2, self.c = z2, c
         self.p, self.one_m_p, a = cat
-        self.sides = signed_ends.sign()  # [2, 1, ..., 1] in effect
-        self.ends = signed_ends.abs()  # [2, *batch, 1]
-        self.upper = self.sides > 0
+        self.ends, self.signed_ends = ends, signed_ends  # [2, *batch, 1]
+        self.upper = c.upper(ends.ndim)
         self.has_gauss, self.has_cat = z2.shape[-1] > 0, a.shape[-1] > 0
         if self.has_cat:
-            self.r = a * self.ends  # [2, *batch, M]: tau a = s r y
+            self.r = a * ends  # [2, *batch, M]: tau a = s r y
             # 1 - r, exactly 0 for the head whose pole is the end
-            a_max = a.amax(-1, keepdim=True)
-            at_pole = (a == a_max) & (self.ends == a_max.reciprocal())
+            at_pole = (a == a.amax(-1, keepdim=True)) & (ends == pole.unsqueeze(-1))
             # clamped too: compiled, 4 of 64 lower bounds of a composite were NaN without
             # the clamp and are the eager ones with it; the likely cause is inductor
             # rounding 1 / a_max apart from the end it chose, so that the exact test above
@@ -1002,11 +1009,10 @@ class _JointFamily:
             # changes nothing
             one_m_r = (c.one - self.r).clamp_min(0.0)
             self.log_one_m_r = torch.log(torch.where(at_pole, torch.zeros_like(self.r), one_m_r))
-            # the per-iteration products, formed once
-            self.signed_r = self.sides * self.r
-            self.r_end2 = self.r * self.ends * c.two
+            # the per-iteration products, formed once (signs are exact)
+            self.signed_r = a * signed_ends
+            self.r_end2 = self.r * ends * c.two
             self.one_m_p_sum = self.one_m_p.sum(-1, keepdim=True)
-        self.signed_ends = signed_ends
 
     def _log_one_plus_x(self, eta, y, log_ym):
         # log(1 + tau a): log1p(r y) above; below log((1 - y) + y (1 - r)), in logs: at
@@ -1077,20 +1083,49 @@ def settled(old: torch.Tensor, new: torch.Tensor, tol: float = SETTLED_STEP) -> 
     return bool((new - old).abs().sub_(old.abs(), alpha=tol).amax() <= tol)
 
 
-def _newton_roots(f_and_step, eta: torch.Tensor, steps: int) -> torch.Tensor | None:
-    """Plain Newton steps capped at ``_MAX_ETA_STEP``, until every root has settled;
-    ``None`` if some has not within ``steps`` (the caller then runs the safeguarded
-    :func:`_bracketed_roots` from its own start). Only where :func:`reads_are_free`: a
-    settled iterate is a root of the increasing ``f``, its only one, so the safeguards
-    are needed only for the iterates that do not settle."""
+def converged(step0: torch.Tensor, step1: torch.Tensor, eta: torch.Tensor, tol: float) -> bool:
+    """Whether the error left after a Newton step ``step1`` (the one before it
+    ``step0``) is at most ``tol`` relative to ``1 + |eta|``, by the quadratic model of
+    the iteration (one host read; NaN never passes).
+
+    The error of the iterate before step ``k`` is ``e_k ~ s_k`` and ``e_{k+1} ~ K
+    e_k^2``, so ``K ~ s_1 / s_0^2`` and the error after ``step1`` is ``~ K s_1^2 = s_1
+    (s_1 / s_0)^2``. A step not yet in the quadratic regime (``s_1 / s_0`` not small)
+    passes only where ``s_1`` itself is below ``tol``; after a capped step ``K`` is
+    overestimated, so the test errs on the safe side. On the
+    benchmark's composite batches this predicts 2e-14 (bounds) and 1.2e-11 (the epsilon
+    rule), where the next step measures 3.4e-14 and 1.2e-11."""
+    ratio = step1 / step0
+    return bool((ratio * ratio * step1).abs().div_(eta.abs().add_(1.0)).amax() <= tol)
+
+
+def settle_tolerance(dtype: torch.dtype) -> float:
+    """The relative error of ``eta`` at which :func:`_newton_roots` may stop after two
+    steps: 1e-12 for a float64 result, 1e-9 (a sixtieth of float32's rounding) for a
+    narrower one, whose rounding then hides it."""
+    return 1e-12 if dtype == torch.float64 else 1e-9
+
+
+def _newton_roots(
+    f_and_step, eta: torch.Tensor, steps: int, tol: float = 1e-12
+) -> torch.Tensor | None:
+    """Plain Newton steps capped at ``_MAX_ETA_STEP``, until every root has
+    :func:`converged` to ``tol`` or settled; ``None`` if some has not within
+    ``steps`` (the caller then runs the safeguarded :func:`_bracketed_roots` from its own
+    start). Only where :func:`reads_are_free`: a settled iterate is a root of the
+    increasing ``f``, its only one, so the safeguards are needed only for the iterates
+    that do not settle."""
+    previous = None
     for i in range(steps):
         _, step = f_and_step(eta)
-        new = eta - step.clamp(-_MAX_ETA_STEP, _MAX_ETA_STEP)
-        # from a start within 0.1 the third step is the first that can settle: no read
-        # before it
-        if i >= 2 and settled(eta, new):
+        step = step.clamp(-_MAX_ETA_STEP, _MAX_ETA_STEP)
+        new = eta - step
+        # from a start within 0.01 the second step already leaves an error of about
+        # 1e-12; a step of at most SETTLED_STEP (the third from such a start) has
+        # settled whatever the last one was
+        if i >= 1 and (converged(previous, step, new, tol) or (i >= 2 and settled(eta, new))):
             return new
-        eta = new
+        previous, eta = step, new
     return None
 
 
@@ -1128,40 +1163,52 @@ def _bracketed_roots(f_and_step, eta: torch.Tensor, steps: int) -> torch.Tensor:
     return eta
 
 
-def joint_roots(f_and_step, eta: torch.Tensor, steps: int, quick_steps: int = 8) -> torch.Tensor:
+def joint_roots(
+    f_and_step, eta: torch.Tensor, steps: int, quick_steps: int = 8, tol: float = 1e-12
+) -> torch.Tensor:
     """The roots of :func:`_bracketed_roots`; where :func:`reads_are_free`, plain Newton
-    first (:func:`_newton_roots`, a third of the ops a step), the safeguarded iteration
-    only if some root has not settled in ``quick_steps``."""
+    first (:func:`_newton_roots` to ``tol``, a third of the ops a step), the safeguarded
+    iteration only if some root has not settled in ``quick_steps``."""
     if reads_are_free(eta):
-        roots = _newton_roots(f_and_step, eta, quick_steps)
+        roots = _newton_roots(f_and_step, eta, quick_steps, tol)
         if roots is not None:
             return roots
     return _bracketed_roots(f_and_step, eta, steps)
 
 
-def _composite_ends(z2, a, delta, c: _Constants):
+def _composite_inputs_ok(z: torch.Tensor, log_prob: torch.Tensor) -> bool:
+    """Whether every entry of ``z`` and ``log_prob`` is finite and ``log_prob <=
+    _LOG_PROB_TOL``, in one read: ``x * 0`` sums to 0 unless ``x`` holds a NaN or an
+    infinity, and ``amax`` propagates NaN (the caller names the fault when it fails)."""
+    if z.device.type == "meta":
+        return True
+    total = (z * 0.0).sum()
+    if log_prob.numel():
+        total = total + (log_prob * 0.0).sum() + log_prob.amax()
+    return bool(total <= _LOG_PROB_TOL)
+
+
+def _composite_ends(z2, a_max, pole, delta, c: _Constants):
     """``(ends, signed_ends)`` as :func:`_family_ends`: above, 1 (every head's pole);
     below, the nearest pole, ``-1 / max z_i^2`` (Gaussian) or ``-1 / a`` (categorical:
-    ``q -> 0``), capped as :func:`_gaussian_roots` caps it where there are Gaussian
-    coordinates."""
+    ``q -> 0``; ``a_max`` the largest ``a`` of a sample and ``pole`` its reciprocal, both
+    ``None`` without categorical heads), capped as :func:`_gaussian_roots` caps it where
+    there are Gaussian coordinates."""
     d = z2.shape[-1]
-    inv = [z2.amax(-1)] if d else []
-    if a.shape[-1]:
-        inv.append(a.amax(-1))
-    inv = torch.stack(inv).amax(0)
-    if d:  # the Gaussian part alone exceeds delta there, so the joint KL does too
-        no_pole = torch.exp(delta * (2.0 / d) + c.one) * 8.0
-    else:  # only where every head is deterministic (p = 1), whose bounds are 0
-        no_pole = torch.where(inv > 0, math.inf, 1.0).to(inv.dtype)
+    if not d:  # no pole only where every head is deterministic (p = 1): bounds 0 there
+        return _family_ends(torch.where(a_max > 0, pole, 1.0).to(a_max.dtype), c)
+    inv = z2.amax(-1) if a_max is None else torch.maximum(z2.amax(-1), a_max)
+    # the Gaussian part alone exceeds delta there, so the joint KL does too
+    no_pole = torch.exp(delta * (2.0 / d) + c.one) * 8.0
     return _family_ends(torch.minimum(inv.reciprocal(), no_pole), c)
 
 
-def _joint_start(z2, cat, delta, ends, c: _Constants) -> torch.Tensor:
+def _joint_start(z2, cat, two_delta, ends, c: _Constants) -> torch.Tensor:
     """Starting ``eta = logit(|tau| / end)`` of the joint solver: the root of the joint
     ``2 KL`` to third order, ``c2 tau^2 + c3 tau^3 = 2 delta`` with
     ``c2 = (d + S4)/2 + sum(a)`` and ``c3 = 2/3 (d - S6 + sum(1 - p) - sum(p a^3))``
     (``S_k = sum_i z_i^k``; the series of both brackets of :func:`_joint_kl2`), as
-    ``|tau| = q (1 - s c3 q / (2 c2))``, ``q = sqrt(2 delta / c2)``, the correction
+    ``|tau| = q (1 - s c3 q / (2 c2))``, ``q = sqrt(two_delta / c2)``, the correction
     bounded to ``[1/2, 2]`` and the start to 0.9 of the way to the end where the series
     does not hold. Within 0.006 of the root over the benchmark's batches, where the
     second order in ``log(|tau| / end)`` was 3.6 off below: two Newton steps fewer."""
@@ -1171,7 +1218,7 @@ def _joint_start(z2, cat, delta, ends, c: _Constants) -> torch.Tensor:
     c2 = (z4.sum(-1) + d) * 0.5 + a.sum(-1)
     c3 = (one_m_p.sum(-1) - (p * a * a * a).sum(-1) + d - (z4 * z2).sum(-1)) * (2.0 / 3.0)
     c2 = c2.clamp_min(c.tiny)
-    q = (delta * c.two / c2).sqrt()
+    q = (two_delta.squeeze(-1) / c2).sqrt() if two_delta.ndim else (two_delta / c2).sqrt()
     # a rare action's a^3 overflows: no correction there
     corr = (c3 * q / (c2 * c.two)).nan_to_num(nan=0.0).unsqueeze(-1)
     tq = q.unsqueeze(-1) * (c.one - c.sides.view(2, *([1] * (q.ndim + 1))) * corr).clamp(0.5, 2.0)
@@ -1226,6 +1273,7 @@ def composite_log_bounds(
     delta: float | torch.Tensor,
     *,
     validate: bool = True,
+    dtype: torch.dtype | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Log clipping range of TRGPPO for a composite policy, before truncation (Eq. 3).
 
@@ -1246,10 +1294,12 @@ def composite_log_bounds(
         delta: trust-region radius of the joint policy, a positive float or a tensor
             broadcasting against the batch shape ``z.shape[:-1]``.
         validate: check the inputs (one host synchronisation).
+        dtype: the result's dtype, where it is not the inputs' (the solver stops once
+            its error is below this dtype's rounding, :func:`settle_tolerance`).
 
     Returns:
-        ``(log_low, log_high)`` of the batch shape, in ``z``'s dtype and device (in
-        ``log_prob``'s where ``D = 0``).
+        ``(log_low, log_high)`` of the batch shape, in ``dtype`` (default ``z``'s, or
+        ``log_prob``'s where ``D = 0``) and on ``z``'s device.
 
     Example:
         >>> import torch
@@ -1259,8 +1309,8 @@ def composite_log_bounds(
         >>> log_high.exp()
         tensor([1.4208, 2.2815])
     """
-    _check_finite("z", z, validate)
-    _check_finite("log_prob", log_prob, validate)
+    _check_finite("z", z, False)  # the types; the values below, in one read
+    _check_finite("log_prob", log_prob, False)
     if z.ndim < 1 or log_prob.ndim < 1 or z.shape[:-1] != log_prob.shape[:-1]:
         raise ValueError(
             f"z [..., D] and log_prob [..., M] must share their batch shape, got "
@@ -1268,43 +1318,57 @@ def composite_log_bounds(
         )
     if z.shape[-1] + log_prob.shape[-1] < 1:
         raise ValueError("a composite policy needs at least one head (D + M >= 1).")
-    if validate and log_prob.numel() and bool((log_prob > _LOG_PROB_TOL).any()):
-        raise ValueError(
-            f"log_prob must be a log-probability (<= 0); got a maximum of "
-            f"{log_prob.max().item():.3g}."
-        )
-    out_dtype = z.dtype if z.shape[-1] else log_prob.dtype
+    if validate and not _composite_inputs_ok(z, log_prob):
+        _check_finite("z", z, True)
+        _check_log_prob(log_prob, True)
+    out_dtype = dtype or (z.dtype if z.shape[-1] else log_prob.dtype)
     dtype = _compute_dtype(z.device)
     zc = z.to(dtype).clamp(-_MAX_ABS_Z, _MAX_ABS_Z)
     z2 = zc * zc
     cat = _categorical_odds(log_prob.to(dtype))
-    delta_t = _check_delta(delta, zc, validate)
-    batch_shape = torch.broadcast_shapes(z2.shape[:-1], delta_t.shape)
-    z2 = z2.expand(*batch_shape, z2.shape[-1])
-    cat = tuple(t.expand(*batch_shape, t.shape[-1]) for t in cat)
+    delta_t = _check_delta(delta, zc, False)
+    batch_shape = z2.shape[:-1]
+    if delta_t.ndim and delta_t.shape != batch_shape:  # a 0-d delta broadcasts as it is
+        batch_shape = torch.broadcast_shapes(batch_shape, delta_t.shape)
+        z2 = z2.expand(*batch_shape, z2.shape[-1])
+        cat = tuple(t.expand(*batch_shape, t.shape[-1]) for t in cat)
+        delta_t = delta_t.expand(batch_shape)
     if isinstance(delta, torch.Tensor):
-        if validate and bool((delta_t > _MAX_GAUSSIAN_DELTA).any()):
+        if (
+            validate
+            and delta_t.numel()
+            and delta_t.device.type != "meta"
+            and not bool((delta_t.amin() >= 0) & (delta_t.amax() <= _MAX_GAUSSIAN_DELTA))
+        ):  # NaN fails both
+            _check_delta(delta, zc, True)
             raise ValueError(_too_big_delta(delta, 1))
         steps = _COMPOSITE_STEPS[-1][1]
     else:
         if float(delta) > _MAX_GAUSSIAN_DELTA:
             raise ValueError(_too_big_delta(delta, 1))
         steps = next(n for top, n in _COMPOSITE_STEPS if float(delta) <= top)
-    delta_t, factor = _small_delta(delta_t.expand(batch_shape))
+    delta_t, factor = _small_delta(delta_t)
     c = _constants(dtype, zc.device)
-    ends, signed_ends = _composite_ends(z2, cat[2], delta_t, c)
-    eta = _joint_start(z2, cat, delta_t, ends, c)
-    if cat[2].shape[-1]:
+    # the largest a = (1 - p) / p of every sample and its reciprocal (its head's pole):
+    # shared by the ends, the start and the family
+    a_max = cat[2].amax(-1) if cat[2].shape[-1] else None
+    pole = None if a_max is None else a_max.reciprocal()
+    ends, signed_ends = _composite_ends(z2, a_max, pole, delta_t, c)
+    delta_k = delta_t.unsqueeze(-1) if delta_t.ndim else delta_t
+    two_delta = delta_k * c.two
+    eta = _joint_start(z2, cat, two_delta, ends, c)
+    if a_max is not None:
         # below, next to a categorical pole, KL ~ p (eta - 1) for the pole's head: its root
         # alone, delta / p + 1, lies right of the joint one; start no left of it
-        a_max = cat[2].amax(-1)
-        at_pole = ends[0, ..., 0] == a_max.reciprocal()
+        at_pole = ends[0, ..., 0] == pole
         lin = delta_t * (a_max + c.one) + c.one
-        lin = torch.where(at_pole & (lin > LIN_START_FROM), lin, -math.inf)
-        eta = torch.stack([torch.maximum(eta[0], lin.unsqueeze(-1)), eta[1]])
-    delta_k = delta_t.unsqueeze(-1) if delta_t.ndim else delta_t
-    log_2delta = torch.log(delta_k * c.two)
-    family = _JointFamily(z2, cat, signed_ends, c)
+        start_there = at_pole & (lin > LIN_START_FROM)
+        # on the CPU one read tells whether any sample starts there (rarely so)
+        if not reads_are_free(eta) or bool(start_there.any()):
+            lin = torch.where(start_there, lin, -math.inf)
+            eta = torch.stack([torch.maximum(eta[0], lin.unsqueeze(-1)), eta[1]])
+    log_2delta = torch.log(two_delta)
+    family = _JointFamily(z2, cat, ends, signed_ends, pole, c)
 
     def f_and_step(eta):
         # Newton on log KL - log delta: nearly linear in eta both where KL ~ tau^2 and
@@ -1316,7 +1380,7 @@ def composite_log_bounds(
         f = torch.log(kl2_safe) - log_2delta
         return f, f / log_slope
 
-    eta = joint_roots(f_and_step, eta, steps)
+    eta = joint_roots(f_and_step, eta, steps, tol=settle_tolerance(out_dtype))
     log_ratio = factor * family.log_ratio(eta)
     finfo = torch.finfo(out_dtype)
     log_low, log_high = log_ratio.to(out_dtype).unbind(0)
@@ -1329,6 +1393,8 @@ def composite_delta_from_epsilon(
     clip_epsilon,
     gaussian_dims: int,
     dim: int | None = None,
+    *,
+    dtype: torch.dtype | None = None,
 ) -> torch.Tensor:
     """``delta="auto"`` for a composite policy with categorical heads, per batch.
 
@@ -1351,6 +1417,9 @@ def composite_delta_from_epsilon(
         clip_epsilon: PPO's epsilon, a number, 0-d tensor or pair ``(low, high)``.
         gaussian_dims: the number ``D >= 0`` of Gaussian coordinates.
         dim: reduce over this batch dimension only (per run), keeping it with size 1.
+        dtype: the dtype of the bounds this delta is for, where it is not
+            ``log_prob``'s: the solver stops once its error is below its rounding
+            (:func:`settle_tolerance`). The result stays in ``log_prob``'s dtype.
 
     Returns:
         A 0-d tensor (with ``dim``: the batch shape with ``dim`` of size 1), in
@@ -1365,6 +1434,7 @@ def composite_delta_from_epsilon(
             f"advantage must have one entry per sample; got {advantage.numel()} and "
             f"{batch.numel()}."
         )
+    tol = settle_tolerance(dtype or log_prob.dtype)
     dtype = _compute_dtype(log_prob.device)
     c = _constants(dtype, log_prob.device)
     lp = log_prob.to(dtype)
@@ -1374,58 +1444,70 @@ def composite_delta_from_epsilon(
     log_down, log_up = log_epsilon_sides(clip_epsilon, dtype if is_tensor_epsilon(
         clip_epsilon) else None)  # fmt: skip
     up = adv > 0
-    target = torch.where(up, torch.as_tensor(log_up, dtype=dtype), torch.as_tensor(
-        log_down, dtype=dtype).neg())  # fmt: skip
-    sign = torch.where(up, c.one, -c.one)
+    # each sample's |log ratio| to reach, |log(1 + eps)| above and |log(1 - eps)| below,
+    # and its side s
+    # (c.one * log_up: a tensor of the solver's dtype, where two numbers give float32)
+    target = torch.where(up, c.one * log_up, -log_down)
+    sign = torch.where(up, c.one, c.minus_one)
     # the ends of tau: 1 above; below the nearest categorical pole -1 / a, or (Gaussian
     # coordinates at z = 0 have none) where their log ratio alone passes 1 - eps
-    cap = torch.exp(target * (2.0 / max(d, 1)) + c.one) * 8.0
-    end = torch.where(up, c.one, torch.minimum(a.amax(-1).reciprocal(), cap))
-
-    def log_ratio_and_slope(tau):
-        t = tau.unsqueeze(-1)
-        x = t * a
-        lr = torch.log1p(x).sum(-1) - 0.5 * d * torch.log1p(-tau)
-        slope = (a / (x + c.one)).sum(-1) + 0.5 * d / (c.one - tau)
-        return lr, slope
+    pole = a.amax(-1).reciprocal()
+    if isinstance(log_down, torch.Tensor):
+        below = torch.minimum(pole, torch.exp(log_down * (-2.0 / max(d, 1)) + c.one) * 8.0)
+    else:  # a number: the cap costs no tensor op
+        below = pole.clamp(max=math.exp(-2.0 * log_down / max(d, 1) + 1.0) * 8.0)
+    end = torch.where(up, c.one, below)
+    signed_end = sign * end
+    neg_target = -target
+    half_d = 0.5 * d
 
     def f_and_step(eta):
+        # log r(tau) = sum log(1 + tau a) - d/2 log(1 - tau), in tau = s end y; its terms
+        # are of the order of the target, so log(1 - tau) needs no log1p here
         y = torch.sigmoid(eta)
-        lr, slope = log_ratio_and_slope(sign * end * y)
-        # sign * log r - |target| is increasing in eta on both sides
-        f = sign * lr - target
-        return f, f / (slope * end * y * (c.one - y))
+        end_y = end * y
+        tau = sign * end_y
+        x = tau.unsqueeze(-1) * a
+        log_r, slope = torch.log1p(x).sum(-1), (a / (x + c.one)).sum(-1)
+        if d:
+            omt = c.one - tau
+            log_r = torch.add(log_r, torch.log(omt), alpha=-half_d)
+            slope = torch.add(slope, omt.reciprocal(), alpha=half_d)
+        # s log r - |target| is increasing in eta on both sides
+        f = torch.addcmul(neg_target, sign, log_r)
+        return f, f / (slope * end_y * (c.one - y))
 
     # start: the root of the second-order log r ~ s1 tau + k tau^2, s1 = sum(a) + d/2,
     # k = (d/2 - sum(a^2)) / 2, written without cancellation (first order where the
     # quadratic has no root near it)
-    s1 = (a.sum(-1) + 0.5 * d).clamp_min(c.tiny)
-    k = (0.5 * d - (a * a).sum(-1)) * 0.5
-    signed = sign * target
-    disc = (s1 * s1 + 4.0 * k * signed).clamp_min(0.25 * s1 * s1)
+    s1 = (a.sum(-1) + half_d).clamp_min(c.tiny)
+    k = (half_d - (a * a).sum(-1)) * 0.5
+    s1_sq = s1 * s1
+    disc = torch.addcmul(s1_sq, k, sign * target, value=4.0).clamp_min(s1_sq * 0.25)
     tau0 = (2.0 * target) / (s1 + disc.sqrt())
     y0 = (tau0 / end).clamp(1e-12, 0.5)
-    eta = joint_roots(f_and_step, torch.log(y0) - torch.log1p(-y0), _COMPOSITE_RULE_STEPS)
-    tau = sign * end * torch.sigmoid(eta)
+    eta = joint_roots(f_and_step, torch.log(y0 / (c.one - y0)), _COMPOSITE_RULE_STEPS, tol=tol)
+    tau = signed_end * torch.sigmoid(eta)
     # KL there: at z = 0 each Gaussian coordinate's bracket of _joint_kl2 is
     # (log(1 - tau) + tau / (1 - tau)) / 2; each head's as there
     log_omt = torch.log1p(-tau)
     x = tau.unsqueeze(-1) * a
     kl = (p * _excess(x)).sum(-1) - one_m_p.sum(-1) * (tau + log_omt)
     if d:
-        kl = kl + (log_omt + tau / (c.one - tau)) * (0.5 * d)
+        kl = kl + (log_omt + tau / (c.one - tau)) * half_d
     usable = adv != 0
     if not d:  # above, without Gaussian coordinates the joint ratio cannot pass 1 / prod p
         usable = usable & (~up | ((-lp).sum(-1) > target))
-    kl = torch.where(usable, kl, torch.zeros_like(kl))
+    kl = torch.where(usable, kl, 0.0)
+    # NaN in, NaN out (a NaN or infinite log_prob or advantage): x * 0 is 0 for every
+    # finite x
     if dim is None:
         delta = kl.amax() if kl.numel() else kl.new_zeros(())
-        bad = torch.isnan(lp).any() | torch.isnan(adv).any()
+        poison = (lp * 0.0).sum() + (adv * 0.0).sum()
     else:
         delta = kl.amax(dim, keepdim=True)
-        bad = torch.isnan(lp).any(-1).any(dim, keepdim=True) | torch.isnan(adv).any(
-            dim, keepdim=True)  # fmt: skip
-    return torch.where(bad, torch.full_like(delta, math.nan), delta).to(log_prob.dtype)
+        poison = (lp * 0.0).sum(-1).sum(dim, keepdim=True) + (adv * 0.0).sum(dim, keepdim=True)
+    return (delta + poison).to(log_prob.dtype)
 
 
 # --------------------------------------------------------------------------------------
