@@ -715,8 +715,11 @@ class _NoHostSync(TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
-def test_no_host_sync_without_validation():
-    """With validate=False the hot path never reads a tensor on the host."""
+def test_no_host_sync_without_validation(monkeypatch):
+    """With validate=False the hot path never reads a tensor on the host where a read
+    would wait (an accelerator, a compiled graph: the fixed step counts, as here with
+    STOP_WHEN_SETTLED off; on the CPU the solvers read to stop early)."""
+    monkeypatch.setattr(kl2clip, "STOP_WHEN_SETTLED", False)
     lp = torch.rand(16).clamp_min(1e-4).log()
     z = torch.randn(16, 6)
     delta = torch.tensor(0.02)
@@ -1059,3 +1062,21 @@ def test_a_tensor_delta_takes_the_steps_of_its_known_bound():
         got = gaussian_log_bounds(z, torch.tensor(delta, dtype=torch.float64), delta_max=delta_max)
         for a, b in zip(got, want):
             torch.testing.assert_close(a, b, rtol=1e-9, atol=0)
+
+
+@pytest.mark.parametrize("delta", [1e-10, 1e-4, 0.02, 0.5, 5.0])
+def test_discrete_bounds_stopping_early_give_the_fixed_steps_values(monkeypatch, delta):
+    """On the CPU the discrete solver stops once the quadratic model puts its error
+    below the result's rounding (kl2clip.converged): the fixed six steps' bounds to
+    1e-10 in float64 and to float32's rounding in float32, from p = 1e-300 to 1 - 1e-15.
+    Fails if it stops before it has converged."""
+    lp = torch.cat([
+        -torch.logspace(-15, math.log10(690.0), 200, dtype=torch.float64),
+        torch.tensor([0.0, -1e-300], dtype=torch.float64),
+    ])  # fmt: skip
+    out = {}
+    for stop in (True, False):
+        monkeypatch.setattr(kl2clip, "STOP_WHEN_SETTLED", stop)
+        out[stop] = [torch.stack(discrete_log_bounds(x, delta)) for x in (lp, lp.float())]
+    torch.testing.assert_close(out[True][0], out[False][0], rtol=1e-10, atol=1e-300)
+    torch.testing.assert_close(out[True][1], out[False][1], rtol=2.4e-7, atol=1e-38)

@@ -251,14 +251,15 @@ def bernoulli_kl(log_p: torch.Tensor, log_q: torch.Tensor) -> torch.Tensor:
 
 
 def _bernoulli_lower_root(
-    log_p: torch.Tensor, log1m_p: torch.Tensor, delta: torch.Tensor
+    log_p: torch.Tensor, log1m_p: torch.Tensor, delta: torch.Tensor, tol: float = 1e-12
 ) -> torch.Tensor:
     """``y = log(q/p) < 0`` solving ``KL_bern(p || p e^y) = delta`` (the root with q < p).
 
     ``F(y) = -p y + (1-p) [log(1-p) - log(1-p e^y)]`` is convex and decreasing on y < 0
     with F(0) = F'(0) = 0 and F''' > 0, so the quadratic estimate lies right of the root.
     Newton from it lands left of the root after one step (convexity) and then increases
-    monotonically to it, so no bracket is needed.
+    monotonically to it, so no bracket is needed. Where :func:`reads_are_free` it stops
+    once the iteration has :func:`converged` to ``tol``.
     """
     p = log_p.exp()
     one_m_p = log1m_p.exp()
@@ -271,14 +272,23 @@ def _bernoulli_lower_root(
     ) / p.clamp_min(tiny)
     # at p = 1 the quadratic start degenerates to the double root y = 0
     y = torch.where(y < 0, y, y_lin)
-    for _ in range(_DISCRETE_NEWTON_STEPS):
+    # on the CPU stop once the quadratic model puts the error below tol (converged)
+    early, previous = reads_are_free(y), None
+    for i in range(_DISCRETE_NEWTON_STEPS):
         log1m_pe = torch.log(-torch.expm1(log_p + y))  # log(1 - p e^y)
         f = -p * y + torch.where(one_m_p > 0, one_m_p * (log1m_p - log1m_pe), torch.zeros_like(p))
         fprime = p * torch.expm1(y) / (-torch.expm1(log_p + y))
         step = (f - delta) / fprime
         y_new = y - step
         # rounding at convergence can produce a 0/0 or a step to y >= 0: keep y
-        y = torch.where(torch.isfinite(y_new) & (y_new < 0), y_new, y)
+        y_new = torch.where(torch.isfinite(y_new) & (y_new < 0), y_new, y)
+        if early:
+            step = y - y_new
+            # a kept iterate (step 0) has converged: 0 / 0 there would fail the test
+            if i >= 1 and converged(previous.where(step != 0, 1.0), step, y_new, tol):
+                return y_new
+            previous = step
+        y = y_new
     return y
 
 
@@ -340,7 +350,10 @@ def discrete_log_bounds(
     # side, whose bound log(1 - (1-p) e^y) - lp grows with -lp without limit
     lp_low = lp.clamp_min(math.log(torch.finfo(dtype).tiny))
     y_low, y_up = _bernoulli_lower_root(
-        torch.stack([lp_low, safe_log1m_p]), torch.stack([log1m_p, lp]), delta_t
+        torch.stack([lp_low, safe_log1m_p]),
+        torch.stack([log1m_p, lp]),
+        delta_t,
+        settle_tolerance(out_dtype),
     )
     log_high = torch.log(-torch.expm1(log1m_p + y_up)) - lp
     log_high = torch.where(at_one, torch.zeros_like(lp), log_high.clamp_min(0.0))
@@ -1095,6 +1108,8 @@ def converged(step0: torch.Tensor, step1: torch.Tensor, eta: torch.Tensor, tol: 
     overestimated, so the test errs on the safe side. On the
     benchmark's composite batches this predicts 2e-14 (bounds) and 1.2e-11 (the epsilon
     rule), where the next step measures 3.4e-14 and 1.2e-11."""
+    if not step1.numel():
+        return True
     ratio = step1 / step0
     return bool((ratio * ratio * step1).abs().div_(eta.abs().add_(1.0)).amax() <= tol)
 
