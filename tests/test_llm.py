@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import importlib.util
 import math
+import re
 
 import pytest
 import torch
@@ -213,6 +214,11 @@ def test_each_token_is_clipped_to_its_own_range(scored, kind):
     policy.model.zero_grad()
     assert float(out.clip_upper_mean) > 1.2 and float(out.delta) == pytest.approx(0.05)
     assert out.clip_fraction_by_prob.shape == (len(PROB_BUCKETS) + 1,)
+    # one advantage per sequence ([B, 1, 1]) broadcasts over its tokens, as in GRPOLoss
+    per_sequence = data.clone()
+    per_sequence["advantage"] = data["advantage"][:, :1].clone()
+    again = loss(per_sequence)
+    torch.testing.assert_close(again.loss_objective, out.loss_objective)
 
 
 @needs_transformers
@@ -251,3 +257,134 @@ def test_trg_losses_refuse_bad_settings_by_name(scored):
         TRGGRPOLoss(policy, delta=-0.1)
     with pytest.raises(ValueError, match="validate must be True or False"):
         TRGGRPOLoss(policy, validate="yes")
+
+
+# --------------------------------------------------------------------------------------
+# The experiment: the digit-sum task and its app
+# --------------------------------------------------------------------------------------
+
+
+def test_the_digit_sum_reward():
+    """1 for digits that sum to the target, falling by 1/5 per unit off, 0 from 5 off or
+    for an answer that is not `digits` single digits."""
+    from torchrl_trgppo.experiments.llm_digits import reward
+
+    assert reward("3 4", 7, 2) == (1.0, True)
+    assert reward(" 3 4 ", 9, 2) == (pytest.approx(0.6), True)
+    assert reward("9 9", 0, 2) == (0.0, True)
+    assert reward("34", 7, 2) == (0.0, False)
+    assert reward("3 4 5", 12, 2) == (0.0, False)
+    assert reward("3 x", 3, 2) == (0.0, False)
+
+
+@pytest.mark.parametrize(
+    "override,named",
+    [
+        ({"algos": ["grpo", "ppo"]}, "algos must be distinct entries"),
+        ({"run": {"group": 1}}, "run.group must be at least 2"),
+        ({"run": {"digits": 5}}, "run.digits must be at most 4"),
+        ({"run": {"clip_epsilon": 1.5}}, "run.clip_epsilon must be a number in (0, 1)"),
+        ({"run": {"delta": -1}}, "run.delta must be 'auto' or a positive number"),
+        ({"stop_at_iteration": 0}, "stop_at_iteration must be null or a positive integer"),
+    ],
+)
+def test_the_llm_settings_are_checked_by_name(override, named):
+    from omegaconf import OmegaConf
+
+    from torchrl_trgppo.experiments.config import ConfigError, validate_llm_config
+    from torchrl_trgppo.experiments.schema import LLMConfig
+
+    cfg = OmegaConf.merge(OmegaConf.structured(LLMConfig), override)
+    with pytest.raises(ConfigError, match=re.escape(named)):
+        validate_llm_config(cfg)
+    validate_llm_config(OmegaConf.structured(LLMConfig))  # the defaults pass
+
+
+def test_the_llm_app_refuses_a_setting_before_any_work(tmp_path):
+    """A refused setting ends the app with one line naming it, exit status 2, nothing
+    written in the run folder."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run(
+        [sys.executable, str(root / "examples" / "llm.py"), "+bogus=1", "run.group=1",
+         f"hydra.run.dir={tmp_path / 'run'}"],
+        capture_output=True, text=True, timeout=120, cwd=root,
+    )  # fmt: skip
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert "bogus is not a setting" in out.stderr and "Traceback" not in out.stderr
+    assert not list((tmp_path / "run").glob("*/seed_*"))
+
+
+@needs_transformers
+@pytest.mark.slow
+def test_the_llm_app_runs_resumes_and_reports(tmp_path):
+    """The app end to end at a tiny size: a first command stops every run at iteration
+    2 with a checkpoint, a second resumes them to 4, and the rows of a resumed run equal
+    those of a run made in one go (the generator's and the optimiser's states restored);
+    then the report: summary.json with intervals, README.md and the figures."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from torchrl_trgppo.experiments.llm_digits import COLUMNS, read_rows
+
+    root = Path(__file__).resolve().parents[1]
+    small = ["seeds=2", "workers=2", "run.iterations=4", "run.sft_steps=3", "run.prompts=2",
+             "run.group=4", "run.checkpoint_every=1"]  # fmt: skip
+
+    def app(run_dir, *extra):
+        return subprocess.run(
+            [sys.executable, str(root / "examples" / "llm.py"), *small, *extra,
+             f"hydra.run.dir={run_dir}"],
+            capture_output=True, text=True, timeout=600, cwd=root,
+        )  # fmt: skip
+
+    chunked, whole = tmp_path / "chunked", tmp_path / "whole"
+    first = app(chunked, "stop_at_iteration=2")
+    assert first.returncode == 0, first.stderr[-3000:]
+    assert "stopped at iteration 2" in first.stdout
+    assert len(read_rows(chunked / "trg_grpo" / "seed_1" / "metrics.csv")) == 2
+    second = app(chunked)
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert app(whole).returncode == 0
+    for algo in ("grpo", "dapo", "trg_grpo"):
+        a = read_rows(chunked / algo / "seed_1" / "metrics.csv")
+        b = read_rows(whole / algo / "seed_1" / "metrics.csv")
+        assert len(a) == len(b) == 4
+        for row_a, row_b in zip(a, b):
+            for column in COLUMNS:
+                if column != "seconds":
+                    x, y = row_a[column], row_b[column]
+                    assert (math.isnan(x) and math.isnan(y)) or x == y, (algo, column)
+    summary = json.loads((chunked / "summary.json").read_text())
+    assert set(summary["algorithms"]) == {"grpo", "dapo", "trg_grpo"}
+    assert len(summary["algorithms"]["trg_grpo"]["iqm"]) == 3
+    assert (chunked / "README.md").is_file() and (chunked / "llm_curves.png").is_file()
+    assert "final reward IQM" in second.stdout
+
+
+@pytest.mark.compile
+@pytest.mark.slow
+@pytest.mark.parametrize("delta", [0.05, "auto"])
+def test_token_bounds_and_objective_compile_with_fullgraph(delta):
+    """The per-token bounds (validate=False) and GRPO's clamped objective with them, as
+    TRGGRPOLoss computes them, under torch.compile(fullgraph=True): the eager values (no
+    graph break, no host read), with the loss's buffers as PPO's epsilon."""
+    log_prob, valid, advantage = _tokens(seed=4, shape=(6, 20))
+    log_weight = torch.randn(6, 20, 1, generator=torch.Generator().manual_seed(5)) * 0.3
+    eps = (torch.tensor(0.2), torch.tensor(0.28))
+
+    def objective(log_weight, log_prob, valid, advantage):
+        low, high, d = token_log_bounds(log_prob, valid, advantage, delta, eps, validate=False)
+        clamped = log_weight.clamp(low.unsqueeze(-1), high.unsqueeze(-1))
+        gain = torch.minimum(log_weight.exp() * advantage, clamped.exp() * advantage)
+        return -gain, d
+
+    eager = objective(log_weight, log_prob, valid, advantage)
+    compiled = torch.compile(objective, fullgraph=True)(log_weight, log_prob, valid, advantage)
+    for a, b in zip(eager, compiled):
+        torch.testing.assert_close(b, a, rtol=1e-5, atol=1e-6)

@@ -131,6 +131,8 @@ class TokenTrustRegion:
             lw = log_weight.detach().squeeze(-1)
             valid = valid & (0.5 * lw * lw <= self.kl_mask_threshold)
         advantage = tensordict.get(self.tensor_keys.advantage, as_padded_tensor=True)
+        if advantage.ndim == log_weight.ndim:  # one per sequence ([B, 1, 1]) broadcasts
+            advantage = torch.broadcast_to(advantage, log_weight.shape)
         eps = self.truncation_epsilon
         with torch.no_grad():
             log_low, log_high, delta = token_log_bounds(

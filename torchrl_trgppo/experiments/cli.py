@@ -1,4 +1,4 @@
-"""Console entry points: ``trgppo-train`` and ``trgppo-bandit`` (Hydra apps).
+"""Console entry points: ``trgppo-train``, ``trgppo-bandit`` and ``trgppo-llm`` (Hydra apps).
 
 This is the only layer that knows Hydra: it composes ``configs/`` (at the repository
 root; install with ``pip install -e .``), builds the TorchRL logger, and hands the
@@ -30,9 +30,11 @@ __all__ = [
     "CONFIG_DIR",
     "bandit_main",
     "exit_after",
+    "llm_main",
     "make_logger",
     "register_configs",
     "run_bandits",
+    "run_llm",
     "seed_dir",
     "train",
     "train_main",
@@ -54,6 +56,7 @@ def register_configs() -> None:
     cs = ConfigStore.instance()
     cs.store(name="train_schema", node=schema.TrainConfig)
     cs.store(name="bandit_schema", node=schema.BanditConfig)
+    cs.store(name="llm_schema", node=schema.LLMConfig)
     for name, node in schema.ALGO_SCHEMAS.items():
         cs.store(group="algo", name=name, node=node)
 
@@ -313,6 +316,75 @@ def bandit_main() -> None:
     exit_after(
         hydra.main(config_path=CONFIG_DIR, config_name="bandit", version_base=None)(run_bandits)
     )
+
+
+def run_llm(cfg) -> dict:
+    """GRPO, DAPO and TRG-GRPO on the digit-sum task
+    (:mod:`~torchrl_trgppo.experiments.llm_digits`), every seed, then the report:
+    ``<algo>/seed_<k>/`` run folders (a finished run is read, a stopped one resumed from
+    its checkpoint), ``summary.json``, ``README.md`` and the figures. Exit status 2 for a
+    setting it refuses, 1 for a file system fault."""
+    from hydra.core.hydra_config import HydraConfig
+    from omegaconf import OmegaConf
+
+    from torchrl_trgppo.experiments import llm_digits
+    from torchrl_trgppo.experiments.checkpoint import check_run_folder
+    from torchrl_trgppo.experiments.config import ConfigError, validate_llm_config
+
+    TASK["started"] = True
+    try:
+        validate_llm_config(cfg)
+    except ConfigError as err:
+        print(f"configuration error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    out_dir = Path(HydraConfig.get().runtime.output_dir)
+    try:
+        check_run_folder(out_dir)
+    except ValueError as err:
+        print(f"run folder error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    start = time.perf_counter()
+    base = llm_digits.RunSettings(**OmegaConf.to_container(cfg.run, resolve=True))
+    stop_at = cfg.get("stop_at_iteration", None)
+    try:
+        results = llm_digits.run_all(
+            base, list(cfg.algos), int(cfg.seeds), out_dir, int(cfg.workers), stop_at
+        )
+        if any(r is None for r in results):
+            left = sum(r is None for r in results)
+            print(f"stopped at iteration {stop_at}: {left} of {len(results)} runs have not "
+                  f"finished; rerun the same command without stop_at_iteration (or with a "
+                  f"larger one) to go on")  # fmt: skip
+            return {}
+        overrides = [o for o in HydraConfig.get().overrides.task
+                     if not o.startswith("stop_at_iteration=")]  # fmt: skip
+        summary = llm_digits.report(
+            out_dir, f"python examples/llm.py {' '.join(overrides)}".strip()
+        )
+    except ValueError as err:  # a run folder written by other settings
+        print(f"run folder error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+    except OSError as err:
+        if err.errno not in FILE_SYSTEM_FAULTS:
+            raise
+        print(f"file system error: {err.filename or out_dir}: {err.strerror or err}. "
+              f"Rerun the same command once it is fixed: finished runs are kept, the "
+              f"others resume from their checkpoints.", file=sys.stderr)  # fmt: skip
+        raise SystemExit(1) from None
+    minutes = (time.perf_counter() - start) / 60
+    for algo, e in sorted(summary["algorithms"].items()):
+        iqm = e["iqm"]
+        print(f"{algo:9s} final reward IQM {iqm[0]:.3f} [{iqm[1]:.3f}, {iqm[2]:.3f}] over "
+              f"{e['runs']} runs")  # fmt: skip
+    print(f"wrote {out_dir / 'README.md'} and {out_dir / 'summary.json'} ({minutes:.1f} min)")
+    return summary
+
+
+def llm_main() -> None:
+    import hydra
+
+    register_resolvers()
+    exit_after(hydra.main(config_path=CONFIG_DIR, config_name="llm", version_base=None)(run_llm))
 
 
 if __name__ == "__main__":

@@ -608,3 +608,44 @@ def validate_bandit_config(cfg) -> None:
             raise ConfigError(f"{path} must be true or false, got {v!r}.")
 
     a_list("map.baselines", m.baselines, a_bool)
+
+
+def validate_llm_config(cfg) -> None:
+    """Check every setting of the token-policy app (``configs/llm.yaml``, schema
+    ``LLMConfig``) by name before any run: unknown keys, the algorithms, positive counts
+    and step sizes, a temperature above 0, PPO's epsilons in (0, 1), and ``delta``
+    ``"auto"`` or a positive number."""
+    from torchrl_trgppo.experiments.llm_digits import ALGORITHMS
+
+    _check_known_keys(cfg)
+    algos = list(cfg.algos)
+    if not algos or any(a not in ALGORITHMS for a in algos) or len(set(algos)) != len(algos):
+        raise ConfigError(f"algos must be distinct entries of {list(ALGORITHMS)}, got {algos}.")
+    counts = {"seeds": cfg.seeds, "workers": cfg.workers}
+    counts.update({f"run.{k}": cfg.run[k] for k in (
+        "iterations", "digits", "prompts", "group", "epochs", "sft_steps", "sft_batch",
+        "hidden", "layers", "checkpoint_every")})  # fmt: skip
+    if cfg.run.digits > 4:
+        raise ConfigError(f"run.digits must be at most 4 (the tokenizer's prompts go to sum "
+                          f"36), got {cfg.run.digits}.")  # fmt: skip
+    for path, v in counts.items():
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(f"{path} must be a positive integer, got {v!r}.")
+    stop = cfg.get("stop_at_iteration", None)
+    if stop is not None and (isinstance(stop, bool) or not isinstance(stop, int) or stop < 1):
+        raise ConfigError(f"stop_at_iteration must be null or a positive integer, got {stop!r}.")
+    if cfg.run.group < 2:
+        raise ConfigError(f"run.group must be at least 2 (GRPO's advantage), got {cfg.run.group}.")
+    for path in ("lr", "sft_lr", "temperature"):
+        v = cfg.run[path]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < math.inf:
+            raise ConfigError(f"run.{path} must be a positive finite number, got {v!r}.")
+    for path in ("clip_epsilon", "dapo_epsilon_high"):
+        v = cfg.run[path]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 < v < 1:
+            raise ConfigError(f"run.{path} must be a number in (0, 1), got {v!r}.")
+    d = cfg.run.delta
+    if d != "auto" and (
+        isinstance(d, bool) or not isinstance(d, (int, float)) or not 0 < d < math.inf
+    ):
+        raise ConfigError(f"run.delta must be 'auto' or a positive number, got {d!r}.")

@@ -25,6 +25,8 @@ __all__ = [
     "EnvConfig",
     "EvalConfig",
     "KLPenaltyAlgoConfig",
+    "LLMConfig",
+    "LLMRunConfig",
     "LoggerConfig",
     "PPOAlgoConfig",
     "PPOConfig",
@@ -187,3 +189,37 @@ class BanditConfig:
     fixed_deltas: list[float] = field(default_factory=lambda: [0.01, 0.1])
     example1_steps: int = 6
     map: BanditMapConfig = field(default_factory=BanditMapConfig)
+
+
+@dataclass
+class LLMRunConfig:
+    """One run of the token-policy experiment
+    (:class:`~torchrl_trgppo.experiments.llm_digits.RunSettings`)."""
+
+    iterations: int = 80
+    digits: int = 2
+    prompts: int = 8
+    group: int = 8
+    epochs: int = 4
+    lr: float = 1e-3
+    sft_steps: int = 100
+    sft_batch: int = 32
+    sft_lr: float = 3e-3
+    temperature: float = 1.0
+    hidden: int = 64
+    layers: int = 2
+    clip_epsilon: float = 0.2
+    dapo_epsilon_high: float = 0.28
+    delta: Any = "auto"
+    checkpoint_every: int = 20
+
+
+@dataclass
+class LLMConfig:
+    """``configs/llm.yaml``: GRPO, DAPO and TRG-GRPO on the digit-sum task."""
+
+    algos: list[str] = field(default_factory=lambda: ["grpo", "dapo", "trg_grpo"])
+    seeds: int = 10
+    workers: int = 2
+    stop_at_iteration: int | None = None
+    run: LLMRunConfig = field(default_factory=LLMRunConfig)
