@@ -615,12 +615,12 @@ def validate_llm_config(cfg) -> None:
     ``LLMConfig``) by name before any run: unknown keys, the algorithms, positive counts
     and step sizes, a temperature above 0, PPO's epsilons in (0, 1), and ``delta``
     ``"auto"`` or a positive number."""
-    from torchrl_trgppo.experiments.llm_digits import ALGORITHMS
+    from torchrl_trgppo.experiments.schema import LLM_ALGORITHMS
 
     _check_known_keys(cfg)
     algos = list(cfg.algos)
-    if not algos or any(a not in ALGORITHMS for a in algos) or len(set(algos)) != len(algos):
-        raise ConfigError(f"algos must be distinct entries of {list(ALGORITHMS)}, got {algos}.")
+    if not algos or any(a not in LLM_ALGORITHMS for a in algos) or len(set(algos)) != len(algos):
+        raise ConfigError(f"algos must be distinct entries of {list(LLM_ALGORITHMS)}, got {algos}.")
     counts = {"seeds": cfg.seeds, "workers": cfg.workers}
     counts.update({f"run.{k}": cfg.run[k] for k in (
         "iterations", "digits", "prompts", "group", "epochs", "sft_steps", "sft_batch",

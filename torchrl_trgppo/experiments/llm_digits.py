@@ -41,9 +41,9 @@ from pathlib import Path
 import torch
 
 from torchrl_trgppo.experiments.checkpoint import load_checkpoint, save_checkpoint
+from torchrl_trgppo.experiments.schema import LLM_ALGORITHMS as ALGORITHMS
 from torchrl_trgppo.token_bounds import PROB_BUCKETS
 
-ALGORITHMS = ("grpo", "dapo", "trg_grpo")
 #: the reward's scale: an answer whose sum is this far from the target or further earns 0
 REWARD_SCALE = 5
 

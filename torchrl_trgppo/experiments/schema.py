@@ -18,6 +18,7 @@ from typing import Any
 
 __all__ = [
     "ALGO_SCHEMAS",
+    "LLM_ALGORITHMS",
     "AlgoConfig",
     "BanditConfig",
     "BanditMapConfig",
@@ -189,6 +190,10 @@ class BanditConfig:
     fixed_deltas: list[float] = field(default_factory=lambda: [0.01, 0.1])
     example1_steps: int = 6
     map: BanditMapConfig = field(default_factory=BanditMapConfig)
+
+
+#: the token-policy experiment's algorithms (:mod:`~torchrl_trgppo.experiments.llm_digits`)
+LLM_ALGORITHMS = ("grpo", "dapo", "trg_grpo")
 
 
 @dataclass
