@@ -356,11 +356,8 @@ def run_llm(cfg) -> dict:
                   f"finished; rerun the same command without stop_at_iteration (or with a "
                   f"larger one) to go on")  # fmt: skip
             return {}
-        overrides = [o for o in HydraConfig.get().overrides.task
-                     if not o.startswith("stop_at_iteration=")]  # fmt: skip
-        summary = llm_digits.report(
-            out_dir, f"python examples/llm.py {' '.join(overrides)}".strip()
-        )
+        command = llm_digits.app_command(out_dir, list(HydraConfig.get().overrides.task))
+        summary = llm_digits.report(out_dir, command)
     except ValueError as err:  # a run folder written by other settings
         print(f"run folder error: {err}", file=sys.stderr)
         raise SystemExit(2) from None

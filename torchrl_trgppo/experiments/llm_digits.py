@@ -382,6 +382,21 @@ def find_llm_runs(out_dir: Path) -> dict[str, list[Path]]:
     return found
 
 
+def app_command(out_dir: Path, overrides: list[str] | None = None) -> str:
+    """The command that made the runs under ``out_dir``: ``examples/llm.py`` with the
+    task overrides (read from Hydra's ``.hydra/overrides.yaml`` where not given; the
+    chunking ``stop_at_iteration`` left out) and the run folder."""
+    if overrides is None:
+        recorded = Path(out_dir) / ".hydra" / "overrides.yaml"
+        overrides = []
+        if recorded.is_file():
+            from omegaconf import OmegaConf
+
+            overrides = [str(o) for o in OmegaConf.load(recorded)]
+    kept = [o for o in overrides if not o.startswith("stop_at_iteration=")]
+    return " ".join(["python examples/llm.py", *kept, f"hydra.run.dir={out_dir}"])
+
+
 def report(out_dir: Path, command: str | None = None, reps: int = 2000) -> dict:
     """``summary.json``, ``README.md`` and the figures of the runs under ``out_dir``:
     per algorithm the final reward (the mean of the last ten iterations, per run) with
@@ -421,7 +436,7 @@ def report(out_dir: Path, command: str | None = None, reps: int = 2000) -> dict:
     figures = _plot(curves, out_dir)
     summary = {"algorithms": table, "figures": [f.name for f in figures]}
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    _write_readme(summary, curves, out_dir / "README.md", command)
+    _write_readme(summary, curves, out_dir / "README.md", command or app_command(out_dir))
     return summary
 
 
@@ -439,7 +454,9 @@ def _plot(curves: dict, out_dir: Path) -> list[Path]:
         ("kl_mean", "per-state KL(old || new), mean"),
         ("clip_fraction", "clip fraction"),
     ]
-    fig, axes = plt.subplots(1, 4, figsize=(16, 3.6))
+    # 1000 px wide: the docs show figures at their width or near it
+    fig, axes = plt.subplots(2, 2, figsize=(10, 6.5))
+    axes = axes.reshape(-1)
     for ax, (column, label) in zip(axes, panels):
         for algo, c in sorted(curves.items()):
             x = c["iteration"][0]
@@ -451,7 +468,7 @@ def _plot(curves: dict, out_dir: Path) -> list[Path]:
     axes[0].legend()
     fig.tight_layout()
     path = out_dir / "llm_curves.png"
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     figures.append(path)
     if "trg_grpo" in curves:
@@ -462,7 +479,7 @@ def _plot(curves: dict, out_dir: Path) -> list[Path]:
             + [f"{lo}<p<={hi}" for lo, hi in itertools.pairwise(PROB_BUCKETS)]
             + [f"p>{PROB_BUCKETS[-1]}"]
         )
-        fig, axes = plt.subplots(1, 2, figsize=(11, 3.6))
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
         up = [np.nanmean(c[f"clip_upper_p{i}"]) for i in range(k)]
         frac = [np.nanmean(c[f"clip_fraction_p{i}"]) for i in range(k)]
         axes[0].bar(names, up)
@@ -474,7 +491,7 @@ def _plot(curves: dict, out_dir: Path) -> list[Path]:
             ax.tick_params(axis="x", labelsize=8)
         fig.tight_layout()
         path = out_dir / "llm_trg_buckets.png"
-        fig.savefig(path, dpi=110)
+        fig.savefig(path, dpi=100)
         plt.close(fig)
         figures.append(path)
     return figures
