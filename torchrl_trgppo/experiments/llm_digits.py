@@ -484,7 +484,8 @@ def _plot(curves: dict, out_dir: Path) -> list[Path]:
         frac = [np.nanmean(c[f"clip_fraction_p{i}"]) for i in range(k)]
         axes[0].bar(names, up)
         axes[0].axhline(1.2, color="k", lw=0.8, ls="--")
-        axes[0].set_title("TRG-GRPO: mean upper ratio u by old probability", fontsize=10)
+        axes[0].set_yscale("log")  # a rare token's u grows like delta / p
+        axes[0].set_title("TRG-GRPO: mean upper ratio u by old probability (log)", fontsize=10)
         axes[1].bar(names, frac)
         axes[1].set_title("TRG-GRPO: clip fraction by old probability", fontsize=10)
         for ax in axes:

@@ -1,0 +1,3 @@
+- algos=[trg_grpo]
+- run.delta=0.02
+- workers=1
