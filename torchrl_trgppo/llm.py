@@ -13,7 +13,12 @@ from torchrl.objectives.llm.grpo import (
     GRPOLossOutput,
 )
 
-from torchrl_trgppo.token_bounds import check_token_delta, token_log_bounds, token_statistics
+from torchrl_trgppo.token_bounds import (
+    TOKEN_STATISTICS,
+    check_token_delta,
+    token_log_bounds,
+    token_statistics,
+)
 
 __all__ = [
     "TRGDAPO",
@@ -25,44 +30,24 @@ __all__ = [
 ]
 
 
-class TRGGRPOLossOutput(GRPOLossOutput):
-    """``GRPOLossOutput`` and, with ``log_statistics=True``, the clipping statistics of
-    :func:`~torchrl_trgppo.token_bounds.token_statistics` (``None`` otherwise)."""
-
-    delta: torch.Tensor | None = None
-    clip_upper_mean: torch.Tensor | None = None
-    clip_lower_mean: torch.Tensor | None = None
-    clip_wider_fraction: torch.Tensor | None = None
-    token_fraction_by_prob: torch.Tensor | None = None
-    clip_fraction_by_prob: torch.Tensor | None = None
-    clip_upper_by_prob: torch.Tensor | None = None
-    clip_lower_by_prob: torch.Tensor | None = None
-
-
-class TRGDAPOLossOutput(DAPOLossOutput):
-    """``DAPOLossOutput`` with the statistics of :class:`TRGGRPOLossOutput`."""
-
-    delta: torch.Tensor | None = None
-    clip_upper_mean: torch.Tensor | None = None
-    clip_lower_mean: torch.Tensor | None = None
-    clip_wider_fraction: torch.Tensor | None = None
-    token_fraction_by_prob: torch.Tensor | None = None
-    clip_fraction_by_prob: torch.Tensor | None = None
-    clip_upper_by_prob: torch.Tensor | None = None
-    clip_lower_by_prob: torch.Tensor | None = None
+def with_statistics(base: type, name: str) -> type:
+    """``base`` (a TorchRL LLM loss output) with one optional field per statistic of
+    :func:`~torchrl_trgppo.token_bounds.token_statistics` (``TOKEN_STATISTICS``; ``None``
+    unless ``log_statistics=True``): the fields listed once, for the three losses."""
+    namespace = {
+        "__annotations__": dict.fromkeys(TOKEN_STATISTICS, "torch.Tensor | None"),
+        "__doc__": f"``{base.__name__}`` and, with ``log_statistics=True``, the clipping "
+        f"statistics of :func:`~torchrl_trgppo.token_bounds.token_statistics`.",
+        "__module__": __name__,
+        "__qualname__": name,
+        **dict.fromkeys(TOKEN_STATISTICS),
+    }
+    return type(name, (base,), namespace)
 
 
-class TRGCISPOLossOutput(CISPOLossOutput):
-    """``CISPOLossOutput`` with the statistics of :class:`TRGGRPOLossOutput`."""
-
-    delta: torch.Tensor | None = None
-    clip_upper_mean: torch.Tensor | None = None
-    clip_lower_mean: torch.Tensor | None = None
-    clip_wider_fraction: torch.Tensor | None = None
-    token_fraction_by_prob: torch.Tensor | None = None
-    clip_fraction_by_prob: torch.Tensor | None = None
-    clip_upper_by_prob: torch.Tensor | None = None
-    clip_lower_by_prob: torch.Tensor | None = None
+TRGGRPOLossOutput = with_statistics(GRPOLossOutput, "TRGGRPOLossOutput")
+TRGDAPOLossOutput = with_statistics(DAPOLossOutput, "TRGDAPOLossOutput")
+TRGCISPOLossOutput = with_statistics(CISPOLossOutput, "TRGCISPOLossOutput")
 
 
 class TokenTrustRegion:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import torch
 
+from torchrl_trgppo.bounds import check_trgppo_settings
 from torchrl_trgppo.kl2clip import (
     check_clip_epsilon,
     discrete_delta_from_epsilon,
@@ -40,25 +41,11 @@ TOKEN_STATISTICS = (
 
 def check_token_delta(delta) -> None:
     """``delta`` of a token loss: a positive number, a positive 0-d tensor or
-    ``"auto"``, checked at construction by name."""
-    if isinstance(delta, str):
-        if delta != "auto":
-            raise ValueError(f"delta must be a positive number or 'auto', got {delta!r}.")
-        return
-    if isinstance(delta, torch.Tensor):
-        if (
-            delta.ndim
-            or not delta.is_floating_point()
-            or not bool(torch.isfinite(delta) & (delta > 0))
-        ):
-            raise ValueError(f"delta must be a positive finite 0-d tensor, got {delta!r}.")
-        return
-    try:
-        ok = not isinstance(delta, bool) and 0 < float(delta) < float("inf")
-    except (TypeError, ValueError):
-        ok = False
-    if not ok:
-        raise ValueError(f"delta must be a positive number or 'auto', got {delta!r}.")
+    ``"auto"``, checked at construction by name (the bounds layer's check, and one
+    value for every token)."""
+    check_trgppo_settings(delta, None, "exact")
+    if isinstance(delta, torch.Tensor) and delta.ndim:
+        raise ValueError(f"delta must be a number or a 0-d tensor, got shape {tuple(delta.shape)}.")
 
 
 def token_log_bounds(

@@ -42,6 +42,7 @@ import torch
 
 from torchrl_trgppo.experiments.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_trgppo.experiments.schema import LLM_ALGORITHMS as ALGORITHMS
+from torchrl_trgppo.experiments.schema import LLMRunConfig
 from torchrl_trgppo.token_bounds import PROB_BUCKETS
 
 #: the reward's scale: an answer whose sum is this far from the target or further earns 0
@@ -59,27 +60,12 @@ COLUMNS = (
 
 
 @dataclasses.dataclass
-class RunSettings:
-    """One run's settings (``configs/llm.yaml`` fills them)."""
+class RunSettings(LLMRunConfig):
+    """One run's settings: the schema's (``configs/llm.yaml``'s ``run``) and which
+    algorithm and seed."""
 
     algo: str = "trg_grpo"
     seed: int = 0
-    iterations: int = 80
-    digits: int = 2  # digits per answer
-    prompts: int = 8  # prompts per iteration
-    group: int = 8  # answers sampled per prompt (GRPO's group)
-    epochs: int = 4  # Adam steps on each batch
-    lr: float = 1e-3
-    sft_steps: int = 150
-    sft_batch: int = 32
-    sft_lr: float = 3e-3
-    temperature: float = 1.0
-    hidden: int = 64
-    layers: int = 2
-    clip_epsilon: float = 0.2
-    dapo_epsilon_high: float = 0.28
-    delta: float | str = "auto"
-    checkpoint_every: int = 20
 
 
 def targets(digits: int) -> range:

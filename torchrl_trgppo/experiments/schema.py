@@ -199,13 +199,14 @@ LLM_ALGORITHMS = ("grpo", "dapo", "trg_grpo")
 @dataclass
 class LLMRunConfig:
     """One run of the token-policy experiment
-    (:class:`~torchrl_trgppo.experiments.llm_digits.RunSettings`)."""
+    (:class:`~torchrl_trgppo.experiments.llm_digits.RunSettings` adds the algorithm and
+    the seed)."""
 
     iterations: int = 80
-    digits: int = 2
-    prompts: int = 8
-    group: int = 8
-    epochs: int = 4
+    digits: int = 2  # digits per answer
+    prompts: int = 8  # prompts per iteration
+    group: int = 8  # answers sampled per prompt (GRPO's group)
+    epochs: int = 4  # Adam steps on each batch
     lr: float = 1e-3
     sft_steps: int = 100
     sft_batch: int = 32
