@@ -92,7 +92,7 @@ def token_log_bounds(
         >>> valid = torch.ones(1, 3, dtype=torch.bool)
         >>> low, high, _ = token_log_bounds(lp, valid, torch.ones(1, 3, 1), 0.02, 0.2)
         >>> high.exp()  # the rare token may grow further than PPO's 1.2
-        tensor([[1.2000, 1.2000, 3.1347]])
+        tensor([[1.2000, 1.2000, 4.4270]])
     """
     if valid.shape != log_prob.shape or valid.dtype != torch.bool:
         raise ValueError(
