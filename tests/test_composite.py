@@ -311,6 +311,75 @@ def test_composite_rule_keeps_every_range_at_least_ppos():
     assert math.isnan(composite_delta_from_epsilon(bad, adv, 0.2, 2).item())
 
 
+def test_composite_rule_of_one_head_on_the_host_is_the_batched_one(monkeypatch):
+    """One categorical head on the CPU: the rule solves, on the host, the likeliest
+    usable sample of each side (its KL is increasing in p). It must give the batched
+    rule's delta (``dim=-1`` over one run takes the batched path) for any batch: to
+    1e-11 for float64 bounds and to the float32 stopping tolerance for float32 ones;
+    NaN in, NaN out."""
+    ran = []
+    host_rule = kl2clip._one_head_rule
+    monkeypatch.setattr(kl2clip, "_one_head_rule", lambda *a: ran.append(host_rule(*a)) or ran[-1])
+    gen = torch.Generator().manual_seed(11)
+    for trial in range(300):
+        n = int(torch.randint(1, 100, (), generator=gen))
+        d = trial % 7
+        scale = 10 ** float(torch.empty(()).uniform_(-6, 2.5, generator=gen))
+        log_prob = -(torch.rand(n, 1, dtype=F64, generator=gen) ** 2) * scale
+        log_prob[0] = (0.0, 1e-7, -1e-300)[trial % 3]  # p = 1, above 1 by rounding, ~1
+        adv = torch.randn(n, dtype=F64, generator=gen)
+        if trial % 5 == 0:
+            adv[::3] = 0
+        if trial % 4 == 0:
+            adv = adv.abs()
+        eps = (0.2, 0.5, 0.05, (0.1, 0.3), (0.2, 2.0))[trial % 5]
+        dtype = (None, torch.float32)[trial % 2]
+        got = composite_delta_from_epsilon(log_prob, adv, eps, d, dtype=dtype)
+        want = composite_delta_from_epsilon(
+            log_prob.view(1, n, 1), adv.view(1, n), eps, d, dim=-1, dtype=dtype
+        ).view(())
+        torch.testing.assert_close(got, want, rtol=1e-11 if dtype is None else 1e-8, atol=0.0)
+    assert sum(r is not None for r in ran) >= 290  # the host path ran (bar a few edges)
+    log_prob = torch.rand(10, 1, dtype=F64).log()
+    adv = torch.randn(10, dtype=F64)
+    for bad_lp, bad_adv in ((3, None), (None, 2)):
+        lp, a = log_prob.clone(), adv.clone()
+        if bad_lp is not None:
+            lp[bad_lp] = math.nan
+        else:
+            a[bad_adv] = math.inf
+        assert math.isnan(composite_delta_from_epsilon(lp, a, 0.2, 2).item())
+
+
+@pytest.mark.parametrize("heads", [1, 2, 5])
+def test_composite_rule_without_gaussians_reaches_ppo_next_to_p_one(heads):
+    """Categorical (or multi-binary) heads alone, each of a sample's heads likely (p up to
+    1 - 1e-9): the lower side's pole -1/a lies far out, and no cap may stop the family
+    short of it, or delta comes out too small and the sample's range narrower than PPO's.
+    Samples that cannot move (every p = 1: the family rescales the other actions, of
+    probability 0) or cannot reach 1 + eps are left out."""
+    p = torch.tensor([0.5, 0.9, 0.99, 0.999, 0.99999, 1 - 1e-9, 1.0], dtype=F64)
+    log_prob = p.log()[:, None].expand(-1, heads).contiguous()
+    z = torch.zeros(len(p), 0, dtype=F64)
+    for eps in (0.2, 0.5, (0.1, 0.3)):
+        lo_eps, hi_eps = eps if isinstance(eps, tuple) else (eps, eps)
+        for sign in (1.0, -1.0):
+            adv = torch.full((len(p),), sign, dtype=F64)
+            delta = composite_delta_from_epsilon(log_prob, adv, eps, gaussian_dims=0)
+            assert math.isfinite(delta.item()) and delta.item() > 0
+            low, high = composite_log_bounds(z, log_prob, delta)
+            if sign < 0:  # every sample that can move reaches 1 - eps, the likeliest exactly
+                movable = p < 1
+                assert bool((low[movable] <= math.log1p(-lo_eps) + 1e-9).all()), (eps, low)
+                assert low[movable].max().item() == pytest.approx(math.log1p(-lo_eps), abs=1e-9)
+            else:  # those whose joint ratio can pass 1 + eps reach it
+                can = p.log() * heads < -math.log1p(hi_eps)
+                assert bool((high[can] >= math.log1p(hi_eps) - 1e-9).all()), (eps, high)
+            if heads == 1:  # the discrete rule, which takes p = 1 at its limit p -> 1
+                want = discrete_delta_from_epsilon(log_prob[:-1, 0], adv[:-1], eps)
+                torch.testing.assert_close(delta, want, rtol=1e-9, atol=1e-15)
+
+
 # --------------------------------------------------------------------------------------
 # The loss and KLToClip on CompositeDistribution
 # --------------------------------------------------------------------------------------

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import functools
 import math
+import sys
 
 import torch
 from torch import nn
@@ -996,6 +997,15 @@ def _excess(y: torch.Tensor) -> torch.Tensor:
     return y - torch.log1p(y)
 
 
+def _over_heads(x: torch.Tensor, keepdim: bool = False, reduce=torch.sum) -> torch.Tensor:
+    """``reduce(x, -1)`` over the categorical heads; of one head, its entry as it is (a
+    view, not a reduction: at 64-sample batches an op costs its dispatch, and one head
+    is the common composite). ``reduce`` is ``torch.sum`` or ``torch.amax``."""
+    if x.shape[-1] == 1:
+        return x if keepdim else x.squeeze(-1)
+    return reduce(x, -1, keepdim=keepdim)
+
+
 class _JointFamily:
     """The joint family of :func:`composite_family_kl` at ``tau = s end sigmoid(eta)``,
     both sides (``s = -1, +1``) stacked first: ``2 KL`` and its slope in ``eta``, and the
@@ -1014,7 +1024,9 @@ class _JointFamily:
         if self.has_cat:
             self.r = a * ends  # [2, *batch, M]: tau a = s r y
             # 1 - r, exactly 0 for the head whose pole is the end
-            at_pole = (a == a.amax(-1, keepdim=True)) & (ends == pole.unsqueeze(-1))
+            at_pole = ends == pole.unsqueeze(-1)
+            if a.shape[-1] > 1:
+                at_pole = at_pole & (a == a.amax(-1, keepdim=True))
             # clamped too: compiled, 4 of 64 lower bounds of a composite were NaN without
             # the clamp and are the eager ones with it; the likely cause is inductor
             # rounding 1 / a_max apart from the end it chose, so that the exact test above
@@ -1025,7 +1037,7 @@ class _JointFamily:
             # the per-iteration products, formed once (signs are exact)
             self.signed_r = a * signed_ends
             self.r_end2 = self.r * ends * c.two
-            self.one_m_p_sum = self.one_m_p.sum(-1, keepdim=True)
+            self.one_m_p_sum = _over_heads(self.one_m_p, keepdim=True)
 
     def _log_one_plus_x(self, eta, y, log_ym):
         # log(1 + tau a): log1p(r y) above; below log((1 - y) + y (1 - r)), in logs: at
@@ -1047,24 +1059,24 @@ class _JointFamily:
             log_opx = self._log_one_plus_x(eta, y, log_ym)
             # log(1 - tau): log sigmoid(-eta) above (tau = y), log1p(end y) below
             log_omt = torch.where(self.upper, log_ym, torch.log1p(self.ends * y))
-            term1 = (self.p * (self.signed_r * y - log_opx)).sum(-1, keepdim=True)
+            term1 = _over_heads(self.p * (self.signed_r * y - log_opx), keepdim=True)
             # 2 (term1 + sum(1 - p) (-tau - log(1 - tau)))
             kl2 = kl2 + (term1 - self.one_m_p_sum * (t + log_omt)) * c.two
             # d KL_h / d eta = a tau s end y (1 - y) / ((1 + x)(1 - tau))
             #                = r end y^2 (1 - y) / ((1 + x)(1 - tau)), in logs
             ratio = torch.exp(log_ym - log_opx - log_omt)
-            slope = slope + (self.r_end2 * ratio).sum(-1, keepdim=True) * (y * y)
+            slope = slope + _over_heads(self.r_end2 * ratio, keepdim=True) * (y * y)
         return kl2, slope
 
     def log_ratio(self, eta):
         """The joint log ratio, ``[2, *batch]``."""
         y = torch.sigmoid(eta)
-        t = self.signed_ends * y
-        out = torch.zeros_like(t.squeeze(-1))
+        out = None
         if self.has_gauss:
-            out = out + _gaussian_family_log_ratio(t.squeeze(-1), self.z2, self.c)
+            out = _gaussian_family_log_ratio((self.signed_ends * y).squeeze(-1), self.z2, self.c)
         if self.has_cat:
-            out = out + self._log_one_plus_x(eta, y, nn.functional.logsigmoid(-eta)).sum(-1)
+            cat = _over_heads(self._log_one_plus_x(eta, y, nn.functional.logsigmoid(-eta)))
+            out = cat if out is None else out + cat
         return out
 
 
@@ -1090,10 +1102,11 @@ def settled(old: torch.Tensor, new: torch.Tensor, tol: float = SETTLED_STEP) -> 
     :func:`reads_are_free`: there the solvers stop once every root has settled, with the
     values of their fixed counts to rounding in a fraction of the ops; elsewhere they run
     the fixed counts (no host synchronisation, no data-dependent loop)."""
-    # max(|step| - tol |old|) <= tol: four ops and one read, NaN propagating
+    # max(|step| - tol |old|) <= tol: four ops and one read, NaN propagating (and
+    # failing the comparison)
     if not new.numel():
         return True
-    return bool((new - old).abs().sub_(old.abs(), alpha=tol).amax() <= tol)
+    return torch.sub((new - old).abs(), old.abs(), alpha=tol).max().item() <= tol
 
 
 def converged(step0: torch.Tensor, step1: torch.Tensor, eta: torch.Tensor, tol: float) -> bool:
@@ -1110,8 +1123,10 @@ def converged(step0: torch.Tensor, step1: torch.Tensor, eta: torch.Tensor, tol: 
     rule), where the next step measures 3.4e-14 and 1.2e-11."""
     if not step1.numel():
         return True
+    # |s1 (s1 / s0)^2| - tol |eta| <= tol: seven ops and one read
     ratio = step1 / step0
-    return bool((ratio * ratio * step1).abs().div_(eta.abs().add_(1.0)).amax() <= tol)
+    error = (ratio * ratio * step1).abs()
+    return torch.sub(error, eta.abs(), alpha=tol).max().item() <= tol
 
 
 def settle_tolerance(dtype: torch.dtype) -> float:
@@ -1199,21 +1214,23 @@ def _composite_inputs_ok(z: torch.Tensor, log_prob: torch.Tensor) -> bool:
         return True
     total = (z * 0.0).sum()
     if log_prob.numel():
-        total = total + (log_prob * 0.0).sum() + log_prob.amax()
-    return bool(total <= _LOG_PROB_TOL)
+        total = torch.add(log_prob.amax(), (log_prob * 0.0).sum()).add_(total)
+    return total.item() <= _LOG_PROB_TOL
 
 
-def _composite_ends(z2, a_max, pole, delta, c: _Constants):
+def _composite_ends(z2, a_max, pole, delta, c: _Constants, host: float | None = None):
     """``(ends, signed_ends)`` as :func:`_family_ends`: above, 1 (every head's pole);
     below, the nearest pole, ``-1 / max z_i^2`` (Gaussian) or ``-1 / a`` (categorical:
     ``q -> 0``; ``a_max`` the largest ``a`` of a sample and ``pole`` its reciprocal, both
     ``None`` without categorical heads), capped as :func:`_gaussian_roots` caps it where
-    there are Gaussian coordinates."""
+    there are Gaussian coordinates (``host``: delta's value, where the host has it)."""
     d = z2.shape[-1]
     if not d:  # no pole only where every head is deterministic (p = 1): bounds 0 there
         return _family_ends(torch.where(a_max > 0, pole, 1.0).to(a_max.dtype), c)
     inv = z2.amax(-1) if a_max is None else torch.maximum(z2.amax(-1), a_max)
     # the Gaussian part alone exceeds delta there, so the joint KL does too
+    if host is not None:  # a number: no tensor op
+        return _family_ends(inv.reciprocal().clamp(max=math.exp(host * (2.0 / d) + 1.0) * 8.0), c)
     no_pole = torch.exp(delta * (2.0 / d) + c.one) * 8.0
     return _family_ends(torch.minimum(inv.reciprocal(), no_pole), c)
 
@@ -1230,8 +1247,8 @@ def _joint_start(z2, cat, two_delta, ends, c: _Constants) -> torch.Tensor:
     d = z2.shape[-1]
     p, one_m_p, a = cat
     z4 = z2 * z2
-    c2 = (z4.sum(-1) + d) * 0.5 + a.sum(-1)
-    c3 = (one_m_p.sum(-1) - (p * a * a * a).sum(-1) + d - (z4 * z2).sum(-1)) * (2.0 / 3.0)
+    c2 = (z4.sum(-1) + d) * 0.5 + _over_heads(a)
+    c3 = (_over_heads(one_m_p) - _over_heads(p * a * a * a) + d - (z4 * z2).sum(-1)) * (2.0 / 3.0)
     c2 = c2.clamp_min(c.tiny)
     q = (two_delta.squeeze(-1) / c2).sqrt() if two_delta.ndim else (two_delta / c2).sqrt()
     # a rare action's a^3 overflows: no correction there
@@ -1348,38 +1365,59 @@ def composite_log_bounds(
         z2 = z2.expand(*batch_shape, z2.shape[-1])
         cat = tuple(t.expand(*batch_shape, t.shape[-1]) for t in cat)
         delta_t = delta_t.expand(batch_shape)
-    if isinstance(delta, torch.Tensor):
-        if (
-            validate
-            and delta_t.numel()
-            and delta_t.device.type != "meta"
-            and not bool((delta_t.amin() >= 0) & (delta_t.amax() <= _MAX_GAUSSIAN_DELTA))
-        ):  # NaN fails both
+    # delta's value on the host: a number's, or a one-element tensor's where reading it
+    # is free (the epsilon rule's output on the CPU); None for others
+    host = None
+    if not isinstance(delta, torch.Tensor):
+        host = float(delta)
+    elif delta_t.numel() == 1 and reads_are_free(delta_t):
+        host = delta_t.item()
+        if validate and not 0.0 <= host <= _MAX_GAUSSIAN_DELTA:  # NaN fails both
             _check_delta(delta, zc, True)
-            raise ValueError(_too_big_delta(delta, 1))
-        steps = _COMPOSITE_STEPS[-1][1]
+    elif (
+        validate
+        and delta_t.numel()
+        and delta_t.device.type != "meta"
+        and not bool((delta_t.amin() >= 0) & (delta_t.amax() <= _MAX_GAUSSIAN_DELTA))
+    ):  # NaN fails both
+        _check_delta(delta, zc, True)
+        raise ValueError(_too_big_delta(delta, 1))
+    if host is not None and host > _MAX_GAUSSIAN_DELTA:
+        raise ValueError(_too_big_delta(delta, 1))
+    if host is not None and host >= 0.0:  # not NaN
+        steps = next(n for top, n in _COMPOSITE_STEPS if host <= top)
     else:
-        if float(delta) > _MAX_GAUSSIAN_DELTA:
-            raise ValueError(_too_big_delta(delta, 1))
-        steps = next(n for top, n in _COMPOSITE_STEPS if float(delta) <= top)
-    delta_t, factor = _small_delta(delta_t)
+        steps = _COMPOSITE_STEPS[-1][1]
+    if host is not None and host >= (_MIN_DELTA if dtype == torch.float64 else _MIN_DELTA_FLOAT32):
+        factor = None  # solved as it is: no op
+    else:
+        delta_t, factor = _small_delta(delta_t)
+        host = None
     c = _constants(dtype, zc.device)
     # the largest a = (1 - p) / p of every sample and its reciprocal (its head's pole):
     # shared by the ends, the start and the family
-    a_max = cat[2].amax(-1) if cat[2].shape[-1] else None
+    a_max = _over_heads(cat[2], reduce=torch.amax) if cat[2].shape[-1] else None
     pole = None if a_max is None else a_max.reciprocal()
-    ends, signed_ends = _composite_ends(z2, a_max, pole, delta_t, c)
+    ends, signed_ends = _composite_ends(z2, a_max, pole, delta_t, c, host)
     delta_k = delta_t.unsqueeze(-1) if delta_t.ndim else delta_t
     two_delta = delta_k * c.two
     eta = _joint_start(z2, cat, two_delta, ends, c)
     if a_max is not None:
         # below, next to a categorical pole, KL ~ p (eta - 1) for the pole's head: its root
-        # alone, delta / p + 1, lies right of the joint one; start no left of it
-        at_pole = ends[0, ..., 0] == pole
-        lin = delta_t * (a_max + c.one) + c.one
-        start_there = at_pole & (lin > LIN_START_FROM)
-        # on the CPU one read tells whether any sample starts there (rarely so)
-        if not reads_are_free(eta) or bool(start_there.any()):
+        # alone, delta / p + 1, lies right of the joint one; start no left of it. On the
+        # CPU one read tells whether any sample starts there (rarely so): with delta on
+        # the host, whether the largest a's root passes LIN_START_FROM
+        if not reads_are_free(eta):
+            starts = True
+        elif host is not None:
+            starts = host * (a_max.max().item() + 1.0) + 1.0 > LIN_START_FROM
+        else:
+            starts = None
+        if starts is not False:
+            at_pole = ends[0, ..., 0] == pole
+            lin = delta_t * (a_max + c.one) + c.one
+            start_there = at_pole & (lin > LIN_START_FROM)
+        if starts or (starts is None and start_there.any().item()):
             lin = torch.where(start_there, lin, -math.inf)
             eta = torch.stack([torch.maximum(eta[0], lin.unsqueeze(-1)), eta[1]])
     log_2delta = torch.log(two_delta)
@@ -1396,7 +1434,9 @@ def composite_log_bounds(
         return f, f / log_slope
 
     eta = joint_roots(f_and_step, eta, steps, tol=settle_tolerance(out_dtype))
-    log_ratio = factor * family.log_ratio(eta)
+    log_ratio = family.log_ratio(eta)
+    if factor is not None:
+        log_ratio = factor * log_ratio
     finfo = torch.finfo(out_dtype)
     log_low, log_high = log_ratio.to(out_dtype).unbind(0)
     return log_low.clamp(finfo.min, 0.0), log_high.clamp(0.0, finfo.max)
@@ -1425,6 +1465,13 @@ def composite_delta_from_epsilon(
     rounding); a composite of Gaussian heads alone takes the Gaussian rule of all their
     coordinates instead (:func:`gaussian_delta_from_epsilon`).
 
+    A sample's KL is a function of its side and its heads' ``p``; with one head it is
+    increasing in ``p`` on both sides, so on the CPU (without ``dim``) only the
+    likeliest usable sample of each side is solved, on the host (``_one_head_rule``).
+    Without Gaussian coordinates a sample whose heads all have ``p = 1`` cannot move
+    along the family and is left out, as are, above, those whose joint ratio cannot
+    pass ``1 + eps``; with them the family reaches down to the nearest head's pole.
+
     Args:
         log_prob: ``[..., M]``, the old log-probability of each categorical head's taken
             action (``M >= 1``).
@@ -1451,26 +1498,40 @@ def composite_delta_from_epsilon(
         )
     tol = settle_tolerance(dtype or log_prob.dtype)
     dtype = _compute_dtype(log_prob.device)
-    c = _constants(dtype, log_prob.device)
     lp = log_prob.to(dtype)
-    adv = advantage.reshape(batch).to(device=lp.device)
-    p, one_m_p, a = _categorical_odds(lp)
+    adv = advantage.reshape(batch)
+    if adv.device != lp.device:
+        adv = adv.to(lp.device)
     d = gaussian_dims
-    log_down, log_up = log_epsilon_sides(clip_epsilon, dtype if is_tensor_epsilon(
-        clip_epsilon) else None)  # fmt: skip
+    tensor_eps = is_tensor_epsilon(clip_epsilon)
+    log_down, log_up = log_epsilon_sides(clip_epsilon, dtype if tensor_eps else None)
+    if dim is None and lp.shape[-1] == 1 and lp.numel() and not tensor_eps and reads_are_free(lp):
+        delta = _one_head_rule(lp.reshape(-1), adv.reshape(-1), d, log_down, log_up, tol)
+        if delta is not None:
+            return torch.tensor(delta, dtype=log_prob.dtype, device=log_prob.device)
+    c = _constants(dtype, log_prob.device)
+    p, one_m_p, a = _categorical_odds(lp)
     up = adv > 0
     # each sample's |log ratio| to reach, |log(1 + eps)| above and |log(1 - eps)| below,
     # and its side s
     # (c.one * log_up: a tensor of the solver's dtype, where two numbers give float32)
     target = torch.where(up, c.one * log_up, -log_down)
     sign = torch.where(up, c.one, c.minus_one)
-    # the ends of tau: 1 above; below the nearest categorical pole -1 / a, or (Gaussian
-    # coordinates at z = 0 have none) where their log ratio alone passes 1 - eps
-    pole = a.amax(-1).reciprocal()
-    if isinstance(log_down, torch.Tensor):
-        below = torch.minimum(pole, torch.exp(log_down * (-2.0 / max(d, 1)) + c.one) * 8.0)
-    else:  # a number: the cap costs no tensor op
-        below = pole.clamp(max=math.exp(-2.0 * log_down / max(d, 1) + 1.0) * 8.0)
+    usable = adv != 0
+    if not d:
+        # without Gaussian coordinates the family moves only heads with p < 1 (a > 0),
+        # and above the joint ratio cannot pass 1 / prod p: such a sample's target has no
+        # root, so it solves a stand-in (every a = 1, target 0.1) whose KL is dropped below
+        usable = usable & (a.amax(-1) > 0) & (~up | ((-lp).sum(-1) > target))
+        a = torch.where(usable.unsqueeze(-1), a, c.one)
+        target = torch.where(usable, target, 0.1)
+    # the ends of tau: 1 above; below the nearest categorical pole -1 / a, capped (with
+    # Gaussian coordinates, at z = 0 poleless) where their log ratio alone passes 1 - eps
+    below = _over_heads(a, reduce=torch.amax).reciprocal()
+    if d and isinstance(log_down, torch.Tensor):
+        below = torch.minimum(below, torch.exp(log_down * (-2.0 / d) + c.one) * 8.0)
+    elif d:  # a number: the cap costs no tensor op
+        below = below.clamp(max=math.exp(-2.0 * log_down / d + 1.0) * 8.0)
     end = torch.where(up, c.one, below)
     signed_end = sign * end
     neg_target = -target
@@ -1483,7 +1544,7 @@ def composite_delta_from_epsilon(
         end_y = end * y
         tau = sign * end_y
         x = tau.unsqueeze(-1) * a
-        log_r, slope = torch.log1p(x).sum(-1), (a / (x + c.one)).sum(-1)
+        log_r, slope = _over_heads(torch.log1p(x)), _over_heads(a / (x + c.one))
         if d:
             omt = c.one - tau
             log_r = torch.add(log_r, torch.log(omt), alpha=-half_d)
@@ -1495,8 +1556,8 @@ def composite_delta_from_epsilon(
     # start: the root of the second-order log r ~ s1 tau + k tau^2, s1 = sum(a) + d/2,
     # k = (d/2 - sum(a^2)) / 2, written without cancellation (first order where the
     # quadratic has no root near it)
-    s1 = (a.sum(-1) + half_d).clamp_min(c.tiny)
-    k = (half_d - (a * a).sum(-1)) * 0.5
+    s1 = (_over_heads(a) + half_d).clamp_min(c.tiny)
+    k = (half_d - _over_heads(a * a)) * 0.5
     s1_sq = s1 * s1
     disc = torch.addcmul(s1_sq, k, sign * target, value=4.0).clamp_min(s1_sq * 0.25)
     tau0 = (2.0 * target) / (s1 + disc.sqrt())
@@ -1507,12 +1568,9 @@ def composite_delta_from_epsilon(
     # (log(1 - tau) + tau / (1 - tau)) / 2; each head's as there
     log_omt = torch.log1p(-tau)
     x = tau.unsqueeze(-1) * a
-    kl = (p * _excess(x)).sum(-1) - one_m_p.sum(-1) * (tau + log_omt)
+    kl = _over_heads(p * _excess(x)) - _over_heads(one_m_p) * (tau + log_omt)
     if d:
         kl = kl + (log_omt + tau / (c.one - tau)) * half_d
-    usable = adv != 0
-    if not d:  # above, without Gaussian coordinates the joint ratio cannot pass 1 / prod p
-        usable = usable & (~up | ((-lp).sum(-1) > target))
     kl = torch.where(usable, kl, 0.0)
     # NaN in, NaN out (a NaN or infinite log_prob or advantage): x * 0 is 0 for every
     # finite x
@@ -1523,6 +1581,104 @@ def composite_delta_from_epsilon(
         delta = kl.amax(dim, keepdim=True)
         poison = (lp * 0.0).sum(-1).sum(dim, keepdim=True) + (adv * 0.0).sum(dim, keepdim=True)
     return (delta + poison).to(log_prob.dtype)
+
+
+def _one_head_rule(lp, adv, d: int, log_down: float, log_up: float, tol: float):
+    """:func:`composite_delta_from_epsilon` of one categorical head (``lp``, ``[B]``) and
+    ``d`` Gaussian coordinates, solved on the host for the two samples that set it;
+    ``None`` where that solve does not settle (the batched one then runs).
+
+    Why: a sample's KL along the rule's family is a function of its side and of ``p``
+    alone, increasing in ``p`` on both sides (the least likely action's ratio is the
+    cheapest to move: for each split of delta between the head and the Gaussian
+    coordinates the head's reachable ratio falls as ``p`` grows). So delta is the KL of
+    the likeliest usable sample of each side, and two scalar Newton solves in Python
+    floats (the batched solve's steps, start and stopping test, in the same float64)
+    replace some ninety tensor ops, each of which costs its dispatch at 64-sample
+    minibatches. One read of the batch; CPU only (:func:`reads_are_free`)."""
+    up, down = adv > 0, adv < 0
+    if not d:  # the batched rule's exclusions (see there)
+        up = up & (lp < -log_up)
+        down = down & (lp < 0)
+    top = torch.stack([torch.where(up, lp, -math.inf), torch.where(down, lp, -math.inf)])
+    # NaN in, NaN out: x * 0 is 0 for every finite x
+    poison = (lp * 0.0).sum() + (adv * 0.0).sum()
+    delta = 0.0
+    for side, (best, target) in enumerate(
+        zip((top.amax(-1) + poison).tolist(), (log_up, -log_down))
+    ):
+        if math.isnan(best):
+            return math.nan
+        if best == -math.inf:  # no usable sample on this side
+            continue
+        try:
+            kl = _one_head_side_kl(
+                min(best, 0.0), 1.0 if side == 0 else -1.0, target, d, log_down, tol
+            )
+        except (ArithmeticError, ValueError):  # overflow, or log of 0 next to a pole
+            return None
+        if kl is None or not math.isfinite(kl):
+            return None
+        delta = max(delta, kl)
+    return delta
+
+
+def _host_sigmoid(eta: float) -> float:
+    if eta >= 0.0:
+        return 1.0 / (1.0 + math.exp(-eta))
+    e = math.exp(eta)
+    return e / (1.0 + e)
+
+
+def _one_head_side_kl(lp: float, s: float, target: float, d: int, log_down: float, tol: float):
+    # the batched rule's steps for one sample (composite_delta_from_epsilon's f_and_step,
+    # start and KL, _newton_roots' stopping), in Python floats
+    p, one_m_p = math.exp(lp), -math.expm1(lp)
+    a = min(math.expm1(-lp), sys.float_info.max) if -lp < 709.0 else sys.float_info.max
+    half_d = 0.5 * d
+    if s > 0:
+        end = 1.0
+    else:
+        end = 1.0 / a if a > 0 else math.inf
+        if d:
+            end = min(end, math.exp(-2.0 * log_down / d + 1.0) * 8.0)
+    s1 = max(a + half_d, sys.float_info.min)
+    k = (half_d - a * a) * 0.5
+    s1_sq = s1 * s1
+    disc = max(s1_sq + 4.0 * k * (s * target), s1_sq * 0.25)
+    tau0 = (2.0 * target) / (s1 + math.sqrt(disc))
+    y0 = min(max(tau0 / end, 1e-12), 0.5)
+    eta = math.log(y0 / (1.0 - y0))
+    previous = None
+    for i in range(8):
+        y = _host_sigmoid(eta)
+        end_y = end * y
+        tau = s * end_y
+        x = tau * a
+        log_r, slope = math.log1p(x), a / (x + 1.0)
+        if d:
+            omt = 1.0 - tau
+            log_r -= half_d * math.log(omt)
+            slope += half_d / omt
+        f = s * log_r - target
+        step = min(max(f / (slope * end_y * (1.0 - y)), -_MAX_ETA_STEP), _MAX_ETA_STEP)
+        new = eta - step
+        if i >= 1 and (
+            abs(step * (step / previous) ** 2) - tol * abs(new) <= tol
+            or (i >= 2 and abs(new - eta) - SETTLED_STEP * abs(eta) <= SETTLED_STEP)
+        ):
+            eta = new
+            break
+        previous, eta = step, new
+    else:
+        return None
+    tau = s * end * _host_sigmoid(eta)
+    log_omt = math.log1p(-tau)
+    x = tau * a
+    kl = p * (x - math.log1p(x)) - one_m_p * (tau + log_omt)
+    if d:
+        kl += (log_omt + tau / (1.0 - tau)) * half_d
+    return kl
 
 
 # --------------------------------------------------------------------------------------
