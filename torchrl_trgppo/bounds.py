@@ -958,7 +958,13 @@ def check_advantage(advantage) -> None:
             f"the advantage must be a floating-point tensor, got "
             f"{getattr(advantage, 'dtype', type(advantage).__name__)}."
         )
-    if advantage.device.type != "meta" and not bool(torch.isfinite(advantage).all()):
+    # a float64 sum is finite where every entry is (bar sums past 1e308: then the check
+    # entry by entry decides), in two ops and one read
+    if (
+        advantage.device.type != "meta"
+        and not math.isfinite(advantage.sum(dtype=torch.float64).item())
+        and not bool(torch.isfinite(advantage).all())
+    ):
         raise ValueError(
             "the advantage holds NaN or inf: delta='auto' reads it (the per-batch rule); "
             "check the value estimator's inputs (rewards, values)."
@@ -1069,7 +1075,14 @@ def composite_heads(
                 if bool(((action < 0) | (action >= k)).any()):
                     raise ValueError(_out_of_range(name, k, action))
             try:
-                lp = head.log_prob(action)
+                if (
+                    type(head) is D.Categorical
+                    and not action.is_floating_point()
+                    and action.shape == head.logits.shape[:-1]
+                ):  # its log_prob, without its support check (a tenth of the time)
+                    lp = head.logits.gather(-1, action.long().unsqueeze(-1)).squeeze(-1)
+                else:
+                    lp = head.log_prob(action)
             except (IndexError, RuntimeError) as err:  # torch's bare index error on the CPU
                 if index and bool(((action < 0) | (action >= k)).any()):
                     raise ValueError(_out_of_range(name, k, action)) from err
@@ -1089,10 +1102,15 @@ def composite_heads(
         # float64, as the single-head path whitens: the bounds are solved in it
         z = whiten(action, loc, scale, squash is not None, limits, validate)
         zs.append(z.reshape(*batch_shape, -1))
-    like = (zs or log_probs or [tensordict.get(name)])[0]
-    empty = like.new_zeros((*batch_shape, 0), dtype=torch.float64)
-    z = torch.cat(zs, -1) if zs else empty
-    log_prob = torch.cat(log_probs, -1).to(torch.float64) if log_probs else empty
+    if not (zs and log_probs):
+        like = (zs or log_probs or [tensordict.get(name)])[0]
+        empty = like.new_zeros((*batch_shape, 0), dtype=torch.float64)
+    z = (zs[0] if len(zs) == 1 else torch.cat(zs, -1)) if zs else empty
+    if log_probs:
+        log_prob = log_probs[0] if len(log_probs) == 1 else torch.cat(log_probs, -1)
+        log_prob = log_prob.to(torch.float64)
+    else:
+        log_prob = empty
     return z, log_prob
 
 

@@ -597,14 +597,15 @@ def _family_roots(
 # --------------------------------------------------------------------------------------
 
 
-def _gaussian_kl2_and_slope(t: torch.Tensor, z2: torch.Tensor, c: _Constants):
+def _gaussian_kl2_and_slope(t: torch.Tensor, z2: torch.Tensor, c: _Constants, log_omt=None):
     """``(2 KL(tau), 2 tau KL'(tau))`` along the exact family, ``t = tau[..., None]``;
     both results keep that trailing dimension of size 1.
 
     With ``w_i = tau z_i^2`` and ``u_i = 1 + w_i``:
     ``2 KL = d (log(1-tau) + tau/(1-tau)) + sum_i (log1p(w_i) - w_i/u_i)`` (each bracket
     is ``O(tau^2)`` and written so that it keeps its digits at small tau) and
-    ``2 tau KL' = tau^2 (d/(1-tau)^2 + sum_i (z_i^2/u_i)^2)``.
+    ``2 tau KL' = tau^2 (d/(1-tau)^2 + sum_i (z_i^2/u_i)^2)``. ``log_omt``: ``log(1 - tau)``
+    where the caller has it.
     """
     w = t * z2
     u = w + c.one
@@ -612,7 +613,8 @@ def _gaussian_kl2_and_slope(t: torch.Tensor, z2: torch.Tensor, c: _Constants):
     xr = z2 / u
     q = (c.one - t).reciprocal()
     d = z2.shape[-1]
-    kl2 = torch.add(per_dim, torch.log1p(-t) + t * q, alpha=d)
+    log_omt = torch.log1p(-t) if log_omt is None else log_omt
+    kl2 = torch.add(per_dim, log_omt + t * q, alpha=d)
     slope = torch.addcmul((xr * xr).sum(-1, keepdim=True), q, q, value=d) * (t * t)
     return kl2, slope
 
@@ -1033,7 +1035,7 @@ class _JointFamily:
             # misses the pole's head and 1 - r is one rounding below 0. Eager the clamp
             # changes nothing
             one_m_r = (c.one - self.r).clamp_min(0.0)
-            self.log_one_m_r = torch.log(torch.where(at_pole, torch.zeros_like(self.r), one_m_r))
+            self.log_one_m_r = torch.log(one_m_r.masked_fill(at_pole, 0.0))
             # the per-iteration products, formed once (signs are exact)
             self.signed_r = a * signed_ends
             self.r_end2 = self.r * ends * c.two
@@ -1052,13 +1054,16 @@ class _JointFamily:
         log_ym = nn.functional.logsigmoid(-eta)
         t = self.signed_ends * y
         kl2 = slope = 0.0
+        log_omt = None
+        if self.has_cat:
+            # log(1 - tau): log sigmoid(-eta) above (tau = y), log1p(end y) below; the
+            # Gaussian coordinates' bracket shares it
+            log_omt = torch.where(self.upper, log_ym, torch.log1p(self.ends * y))
         if self.has_gauss:
-            kl2, g_slope = _gaussian_kl2_and_slope(t, self.z2, c)
+            kl2, g_slope = _gaussian_kl2_and_slope(t, self.z2, c, log_omt)
             slope = g_slope * torch.exp(log_ym)  # 2 tau KL' (1 - y)
         if self.has_cat:
             log_opx = self._log_one_plus_x(eta, y, log_ym)
-            # log(1 - tau): log sigmoid(-eta) above (tau = y), log1p(end y) below
-            log_omt = torch.where(self.upper, log_ym, torch.log1p(self.ends * y))
             term1 = _over_heads(self.p * (self.signed_r * y - log_opx), keepdim=True)
             # 2 (term1 + sum(1 - p) (-tau - log(1 - tau)))
             kl2 = kl2 + (term1 - self.one_m_p_sum * (t + log_omt)) * c.two
@@ -1248,15 +1253,15 @@ def _joint_start(z2, cat, two_delta, ends, c: _Constants) -> torch.Tensor:
     p, one_m_p, a = cat
     z4 = z2 * z2
     c2 = (z4.sum(-1) + d) * 0.5 + _over_heads(a)
-    c3 = (_over_heads(one_m_p) - _over_heads(p * a * a * a) + d - (z4 * z2).sum(-1)) * (2.0 / 3.0)
+    c3_bracket = _over_heads(one_m_p) - _over_heads(p * a * a * a) + d - (z4 * z2).sum(-1)
     c2 = c2.clamp_min(c.tiny)
     q = (two_delta.squeeze(-1) / c2).sqrt() if two_delta.ndim else (two_delta / c2).sqrt()
-    # a rare action's a^3 overflows: no correction there
-    corr = (c3 * q / (c2 * c.two)).nan_to_num(nan=0.0).unsqueeze(-1)
+    # c3 q / (2 c2), c3 = 2/3 of the bracket; a rare action's a^3 overflows: no
+    # correction there
+    corr = (c3_bracket * q / (c2 * 3.0)).nan_to_num(nan=0.0).unsqueeze(-1)
     tq = q.unsqueeze(-1) * (c.one - c.sides.view(2, *([1] * (q.ndim + 1))) * corr).clamp(0.5, 2.0)
     # a start past an end (the series far outside its range) starts at 0.9 of the way
-    y = (tq / ends).clamp(max=0.9)
-    return torch.log(y) - torch.log1p(-y)
+    return torch.logit((tq / ends).clamp(max=0.9))
 
 
 def _joint_kl2(t, z2, cat, c: _Constants) -> torch.Tensor:
@@ -1562,7 +1567,7 @@ def composite_delta_from_epsilon(
     disc = torch.addcmul(s1_sq, k, sign * target, value=4.0).clamp_min(s1_sq * 0.25)
     tau0 = (2.0 * target) / (s1 + disc.sqrt())
     y0 = (tau0 / end).clamp(1e-12, 0.5)
-    eta = joint_roots(f_and_step, torch.log(y0 / (c.one - y0)), _COMPOSITE_RULE_STEPS, tol=tol)
+    eta = joint_roots(f_and_step, torch.logit(y0), _COMPOSITE_RULE_STEPS, tol=tol)
     tau = signed_end * torch.sigmoid(eta)
     # KL there: at z = 0 each Gaussian coordinate's bracket of _joint_kl2 is
     # (log(1 - tau) + tau / (1 - tau)) / 2; each head's as there
