@@ -339,7 +339,9 @@ def test_composite_rule_of_one_head_on_the_host_is_the_batched_one(monkeypatch):
             log_prob.view(1, n, 1), adv.view(1, n), eps, d, dim=-1, dtype=dtype
         ).view(())
         torch.testing.assert_close(got, want, rtol=1e-11 if dtype is None else 1e-8, atol=0.0)
-    assert sum(r is not None for r in ran) >= 290  # the host path ran (bar a few edges)
+    # the host path ran, bar one batch whose likeliest usable sample above has p = e^-86
+    # (its solve takes more than the quick steps)
+    assert sum(r is not None for r in ran) >= 299
     log_prob = torch.rand(10, 1, dtype=F64).log()
     adv = torch.randn(10, dtype=F64)
     for bad_lp, bad_adv in ((3, None), (None, 2)):
@@ -349,6 +351,23 @@ def test_composite_rule_of_one_head_on_the_host_is_the_batched_one(monkeypatch):
         else:
             a[bad_adv] = math.inf
         assert math.isnan(composite_delta_from_epsilon(lp, a, 0.2, 2).item())
+
+
+def test_composite_bounds_and_rule_of_a_batch_of_several_dimensions():
+    """A ``[3, 5]`` batch gives, sample by sample, the bounds and (one head, the host
+    path; two heads, the batched one) the delta of the same 15 samples flattened."""
+    torch.manual_seed(12)
+    z = torch.randn(3, 5, 4, dtype=F64)
+    adv = torch.randn(3, 5, dtype=F64)
+    for heads in (1, 2):
+        log_prob = torch.rand(3, 5, heads, dtype=F64).log()
+        delta = composite_delta_from_epsilon(log_prob, adv, 0.2, 4)
+        flat = composite_delta_from_epsilon(log_prob.view(15, heads), adv.view(15), 0.2, 4)
+        torch.testing.assert_close(delta, flat, rtol=1e-11, atol=0.0)
+        low, high = composite_log_bounds(z, log_prob, delta)
+        flat_low, flat_high = composite_log_bounds(z.view(15, 4), log_prob.view(15, heads), delta)
+        torch.testing.assert_close(low, flat_low.view(3, 5), rtol=1e-12, atol=0.0)
+        torch.testing.assert_close(high, flat_high.view(3, 5), rtol=1e-12, atol=0.0)
 
 
 @pytest.mark.parametrize("heads", [1, 2, 5])

@@ -1628,6 +1628,15 @@ def _one_head_rule(lp, adv, d: int, log_down: float, log_up: float, tol: float):
     return delta
 
 
+def _host_div(x: float, y: float) -> float:
+    # x / y as a tensor divides (IEEE): y = 0 gives an infinity, or NaN for 0 / 0
+    if y:
+        return x / y
+    return (
+        math.nan if x == 0 or math.isnan(x) else math.copysign(math.inf, x) * math.copysign(1.0, y)
+    )
+
+
 def _host_sigmoid(eta: float) -> float:
     if eta >= 0.0:
         return 1.0 / (1.0 + math.exp(-eta))
@@ -1666,10 +1675,10 @@ def _one_head_side_kl(lp: float, s: float, target: float, d: int, log_down: floa
             log_r -= half_d * math.log(omt)
             slope += half_d / omt
         f = s * log_r - target
-        step = min(max(f / (slope * end_y * (1.0 - y)), -_MAX_ETA_STEP), _MAX_ETA_STEP)
+        step = min(max(_host_div(f, slope * end_y * (1.0 - y)), -_MAX_ETA_STEP), _MAX_ETA_STEP)
         new = eta - step
         if i >= 1 and (
-            abs(step * (step / previous) ** 2) - tol * abs(new) <= tol
+            abs(step * _host_div(step, previous) ** 2) - tol * abs(new) <= tol
             or (i >= 2 and abs(new - eta) - SETTLED_STEP * abs(eta) <= SETTLED_STEP)
         ):
             eta = new
