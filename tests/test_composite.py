@@ -97,6 +97,16 @@ def test_one_head_gives_that_heads_bound():
         want = discrete_log_bounds(log_prob[:, 0], delta)
         for g, w in zip(got, want):
             torch.testing.assert_close(g, w, rtol=1e-9, atol=1e-300)
+    # every coordinate next to the mean: the Gaussian poles lie far out and the lower
+    # side ends where the Gaussian part alone exceeds delta, whether delta is a number
+    # (read on the host) or one per sample
+    small = torch.randn(50, 2, dtype=F64) * 1e-4
+    for delta in (0.05, 5.0):
+        want = gaussian_log_bounds(small, delta)
+        for delta_arg in (delta, torch.full((50,), delta, dtype=F64)):
+            got = composite_log_bounds(small, none[:50], delta_arg)
+            for g, w in zip(got, want):
+                torch.testing.assert_close(g, w, rtol=1e-9, atol=0)
 
 
 def test_heads_share_one_multiplier():
