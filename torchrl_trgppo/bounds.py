@@ -1519,7 +1519,8 @@ class BoundsSource:
         if self.settings.validate and log_low.device.type != "meta":
             self._check_stored(tensordict, keys, present, log_low, log_high, record, eps)
         log_low, log_high = log_low.detach(), log_high.detach()
-        if not self.settings.truncate:
+        if not self.settings.truncate or (record is not None and self.settings.validate):
+            # (a checked record: KLToClip truncated them with this epsilon already)
             return log_low, log_high
         # idempotent for bounds KLToClip truncated with the same epsilon
         return truncate_log_bounds(log_low, log_high, eps)
