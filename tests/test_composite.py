@@ -363,6 +363,28 @@ def test_composite_rule_of_one_head_on_the_host_is_the_batched_one(monkeypatch):
         assert math.isnan(composite_delta_from_epsilon(lp, a, 0.2, 2).item())
 
 
+def test_composite_rule_takes_a_tensor_epsilon_as_its_number():
+    """``clip_epsilon`` as a 0-d tensor (a schedule's) or a pair of them gives the delta
+    of the same numbers, with and without Gaussian coordinates, one head or two, for the
+    batch and per run (a tensor epsilon takes the batched solve)."""
+    torch.manual_seed(13)
+    for heads, d in ((1, 0), (1, 3), (2, 0), (2, 3), (2, 1)):
+        log_prob = torch.rand(40, heads, dtype=F64).log() * 2
+        adv = torch.randn(40, dtype=F64)
+        for eps in (0.2, (0.1, 0.3), 0.9):  # 0.9, d = 1: the lower side's cap binds
+            if isinstance(eps, tuple):
+                as_tensor = tuple(torch.tensor(e, dtype=F64) for e in eps)
+            else:
+                as_tensor = torch.tensor(eps, dtype=F64)
+            want = composite_delta_from_epsilon(log_prob, adv, eps, d)
+            got = composite_delta_from_epsilon(log_prob, adv, as_tensor, d)
+            torch.testing.assert_close(got, want, rtol=1e-11, atol=0.0)
+            runs = (log_prob.view(4, 10, heads), adv.view(4, 10))
+            want = composite_delta_from_epsilon(*runs, eps, d, dim=-1)
+            got = composite_delta_from_epsilon(*runs, as_tensor, d, dim=-1)
+            torch.testing.assert_close(got, want, rtol=1e-11, atol=0.0)
+
+
 def test_composite_bounds_and_rule_of_a_batch_of_several_dimensions():
     """A ``[3, 5]`` batch gives, sample by sample, the bounds and (one head, the host
     path; two heads, the batched one) the delta of the same 15 samples flattened."""
