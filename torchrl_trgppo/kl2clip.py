@@ -1412,19 +1412,14 @@ def composite_log_bounds(
         # alone, delta / p + 1, lies right of the joint one; start no left of it. On the
         # CPU one read tells whether any sample starts there (rarely so): with delta on
         # the host, whether the largest a's root passes LIN_START_FROM
-        if not reads_are_free(eta):
-            starts = True
-        elif host is not None:
-            starts = host * (a_max.max().item() + 1.0) + 1.0 > LIN_START_FROM
-        else:
-            starts = None
-        if starts is not False:
+        free = reads_are_free(eta)
+        if not free or host is None or host * (a_max.max().item() + 1.0) + 1.0 > LIN_START_FROM:
             at_pole = ends[0, ..., 0] == pole
             lin = delta_t * (a_max + c.one) + c.one
             start_there = at_pole & (lin > LIN_START_FROM)
-        if starts or (starts is None and start_there.any().item()):
-            lin = torch.where(start_there, lin, -math.inf)
-            eta = torch.stack([torch.maximum(eta[0], lin.unsqueeze(-1)), eta[1]])
+            if not free or host is not None or start_there.any().item():
+                lin = torch.where(start_there, lin, -math.inf)
+                eta = torch.stack([torch.maximum(eta[0], lin.unsqueeze(-1)), eta[1]])
     log_2delta = torch.log(two_delta)
     family = _JointFamily(z2, cat, ends, signed_ends, pole, c)
 
@@ -1648,7 +1643,10 @@ def _one_head_side_kl(lp: float, s: float, target: float, d: int, log_down: floa
     # the batched rule's steps for one sample (composite_delta_from_epsilon's f_and_step,
     # start and KL, _newton_roots' stopping), in Python floats
     p, one_m_p = math.exp(lp), -math.expm1(lp)
-    a = min(math.expm1(-lp), sys.float_info.max) if -lp < 709.0 else sys.float_info.max
+    try:
+        a = math.expm1(-lp)
+    except OverflowError:  # the batched rule clamps a to the largest float
+        a = sys.float_info.max
     half_d = 0.5 * d
     if s > 0:
         end = 1.0
